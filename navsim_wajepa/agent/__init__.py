@@ -1,0 +1,1 @@
+"""The NAVSIM agent: thin glue from NAVSIM types to model tensors."""

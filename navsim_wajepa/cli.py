@@ -1,0 +1,51 @@
+"""The ``wajepa`` command line.
+
+Each sub-command lives next to the code it drives and is imported only when it runs, so
+``wajepa --help`` stays fast and a missing optional dependency only affects its own command.
+Every target is a function ``f(argv: list[str]) -> int`` that parses its own arguments.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+from typing import Dict, List, Optional, Tuple
+
+# name -> (module:function, one-line help)
+COMMANDS: Dict[str, Tuple[str, str]] = {
+    "make-world": ("navsim_wajepa.data.synthetic:make_world_cli", "write a synthetic OpenScene-format world"),
+    "pretrain": ("navsim_wajepa.train.pretrain:pretrain_cli", "Stage-1 hybrid future-masked pre-training"),
+    "action-stats": ("navsim_wajepa.agent.normalization:action_stats_cli", "compute trajectory normalisation statistics"),
+    "score": ("navsim_wajepa.eval.multiseed:score_cli", "10-seed NAVSIM scoring through NAVSIM's evaluator"),
+    "stats": ("navsim_wajepa.eval.stats:stats_cli", "seed statistics of NAVSIM score CSVs"),
+    "demo": ("navsim_wajepa.demo:demo_cli", "the whole pipeline on the embedded synthetic world (CPU)"),
+    "navsim-searchpath": ("navsim_wajepa.agent_configs.searchpath:searchpath_cli", "print the hydra.searchpath override for NAVSIM"),
+}
+
+
+def _usage() -> str:
+    lines = ["usage: wajepa COMMAND [ARGS...]", "", "commands:"]
+    width = max(len(name) for name in COMMANDS)
+    for name, (_, help_text) in COMMANDS.items():
+        lines.append(f"  {name.ljust(width)}  {help_text}")
+    lines.append("")
+    lines.append("Run 'wajepa COMMAND --help' for the options of one command.")
+    return "\n".join(lines)
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage())
+        return 0
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"wajepa: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
+        return 2
+    module_name, func_name = COMMANDS[name][0].split(":")
+    func = getattr(importlib.import_module(module_name), func_name)
+    return int(func(rest) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""OpenScene-format reading, camera preprocessing and the synthetic driving world."""

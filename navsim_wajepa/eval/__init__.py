@@ -1,0 +1,1 @@
+"""Evaluation: multi-seed scoring and statistics, open-loop and temporal metrics, plots."""

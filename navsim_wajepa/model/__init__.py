@@ -1,0 +1,1 @@
+"""Model code: pure torch + einops. Nothing below this package imports the NAVSIM devkit."""

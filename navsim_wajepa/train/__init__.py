@@ -1,0 +1,1 @@
+"""Stage-1 pre-training: Lightning module and data module."""
