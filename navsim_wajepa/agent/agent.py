@@ -1,0 +1,264 @@
+"""``WAJEPAAgent``: the NAVSIM agent of WA-JEPA.
+
+NAVSIM's training loop calls ``forward(features)`` and then ``compute_loss(features, targets,
+predictions)``; forward never sees targets (DESIGN.md 5.1). So ``forward`` encodes the history
+once and returns that encoding (and, in eval mode, a sampled trajectory); ``compute_loss``
+noises the targets, runs the joint predictor and returns L_Stage2, reusing the encoding.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from contextlib import nullcontext
+from typing import Any, Dict, List, Optional, Sequence, Union
+
+import numpy as np
+import pytorch_lightning as pl
+import torch
+from torch import Tensor
+
+from ..data.cameras import decode_jpeg_payload
+from ..devkit import AbstractAgent, AgentInput, SensorConfig, Trajectory, TrajectorySampling
+from ..model.checkpoint import CheckpointError, load_vjepa2_encoder
+from ..model.wajepa import WAJEPA
+from .callbacks import EMATargetCallback, LossTermsCallback
+from .config import WAJEPAAgentConfig
+from .features import WAJEPAFeatureBuilder
+from .normalization import ActionNormalizer
+from .targets import WAJEPATargetBuilder
+
+logger = logging.getLogger(__name__)
+
+TARGET_ENCODER_PREFIX = "model.target_encoder."
+
+
+def _torch_load(path: str) -> Any:
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except TypeError:  # torch < 1.13 has no weights_only
+        return torch.load(path, map_location="cpu")
+    except FileNotFoundError:
+        raise
+    except Exception as exc:
+        raise CheckpointError(f"cannot read checkpoint {path}: {exc}") from exc
+
+
+def strict_load(module: torch.nn.Module, state: Dict[str, Tensor], what: str,
+                allow_missing: Sequence[str] = ()) -> None:
+    """Load ``state`` into ``module``; any missing (beyond the ``allow_missing`` prefixes),
+    unexpected or mis-shaped key is an error that lists them all."""
+    own = module.state_dict()
+    missing = [k for k in own if k not in state and not any(k.startswith(p) for p in allow_missing)]
+    unexpected = [k for k in state if k not in own]
+    mismatched = [f"{k}: checkpoint {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"
+                  for k in state if k in own and tuple(state[k].shape) != tuple(own[k].shape)]
+    if missing or unexpected or mismatched:
+        parts = [f"{what} does not match the model:"]
+        for label, keys in (("missing", missing), ("unexpected", unexpected), ("mis-shaped", mismatched)):
+            if keys:
+                parts.append(f"  {label} ({len(keys)}): " + ", ".join(keys[:20]) + (" ..." if len(keys) > 20 else ""))
+        raise CheckpointError("\n".join(parts))
+    module.load_state_dict(state, strict=False)
+
+
+class WAJEPAAgent(AbstractAgent):
+    """WA-JEPA as a NAVSIM agent (camera-only; no lidar, no privileged scene at inference)."""
+
+    def __init__(self, trajectory_sampling: TrajectorySampling, config: Union[WAJEPAAgentConfig, Dict[str, Any], None] = None,
+                 checkpoint_path: Optional[str] = None):
+        super().__init__(trajectory_sampling=trajectory_sampling, requires_scene=False)
+        if config is None:
+            config = WAJEPAAgentConfig()
+        elif isinstance(config, dict):
+            config = WAJEPAAgentConfig(**config)
+        if int(round(trajectory_sampling.num_poses)) != 8:
+            raise ValueError(f"WA-JEPA predicts 8 poses at 0.5 s; trajectory_sampling has {trajectory_sampling.num_poses}")
+        self._config = config
+        self._checkpoint_path = checkpoint_path
+        # Scoring passes a checkpoint: the EMA target encoder is a training-only module and is
+        # not built then; initialize() drops exactly its keys.
+        self.model = WAJEPA(config.model_config(), build_target_encoder=checkpoint_path is None)
+        self.normalizer = ActionNormalizer(config.action_mean, config.action_std)
+        self.last_logs: Dict[str, Tensor] = {}
+        if checkpoint_path is None:
+            self._initialise_weights()
+
+    # ------------------------------------------------------------------ NAVSIM interface
+    def name(self) -> str:
+        return "wa_jepa_agent"
+
+    def get_sensor_config(self) -> SensorConfig:
+        """The 4 cameras at the history frames, plus the future frames the target builder
+        reads (absolute frame indices in the scene: NAVSIM's convention); no lidar."""
+        cfg = self._config
+        frames = list(range(cfg.history_frames))
+        if cfg.future_objective != "none":
+            frames += list(range(cfg.history_frames, cfg.history_frames + cfg.future_frames))
+        selected = {name: frames for name in cfg.cameras}
+        all_cameras = ("cam_f0", "cam_l0", "cam_l1", "cam_l2", "cam_r0", "cam_r1", "cam_r2", "cam_b0")
+        unknown = set(cfg.cameras) - set(all_cameras)
+        if unknown:
+            raise ValueError(f"config.cameras has unknown cameras {sorted(unknown)}; expected a subset of {all_cameras}")
+        return SensorConfig(**{name: selected.get(name, False) for name in all_cameras}, lidar_pc=False)
+
+    def initialize(self) -> None:
+        """Load ``checkpoint_path``: a Lightning checkpoint of this agent (keys ``agent.*``).
+        The target encoder's keys are dropped by name; everything else must match exactly."""
+        if self._checkpoint_path is None:
+            raise ValueError("WAJEPAAgent.initialize() needs agent.checkpoint_path (a Lightning .ckpt of this agent)")
+        ckpt = _torch_load(self._checkpoint_path)
+        state = ckpt.get("state_dict", ckpt) if isinstance(ckpt, dict) else None
+        if not isinstance(state, dict):
+            raise CheckpointError(f"{self._checkpoint_path}: expected a Lightning checkpoint with a 'state_dict'")
+        # Strip only the leading "agent." of NAVSIM's AgentLightningModule (str.replace would
+        # also mangle inner names that contain "agent.").
+        state = {k[len("agent."):] if k.startswith("agent.") else k: v for k, v in state.items()}
+        state = {k: v for k, v in state.items() if not k.startswith(TARGET_ENCODER_PREFIX)}
+        own_target = [k for k in self.state_dict() if k.startswith(TARGET_ENCODER_PREFIX)]
+        state.update({k: self.state_dict()[k] for k in own_target})
+        strict_load(self, state, f"checkpoint {self._checkpoint_path}")
+        self.eval()
+
+    def get_feature_builders(self) -> List[WAJEPAFeatureBuilder]:
+        return [WAJEPAFeatureBuilder(self._config)]
+
+    def get_target_builders(self) -> List[WAJEPATargetBuilder]:
+        return [WAJEPATargetBuilder(self._config)]
+
+    def forward(self, features: Dict[str, Tensor]) -> Dict[str, Tensor]:
+        history = self._cameras(features, "cameras")
+        z_ctx = self.model.encode_context(history)
+        predictions: Dict[str, Tensor] = {"context": z_ctx}
+        if not self.training:
+            actions = self.model.sample_actions(
+                z_ctx, features["history_actions"].float(), features["ego_state"].float(), [self._config.seed]
+            )["actions"]
+            predictions["trajectory"] = self.normalizer.denormalize(actions[:, 0].float())
+        return predictions
+
+    def compute_loss(self, features: Dict[str, Tensor], targets: Dict[str, Tensor],
+                     predictions: Dict[str, Tensor]) -> Tensor:
+        future = self._cameras(targets, "future_cameras") if self.model.cfg.needs_targets else None
+        loss, logs = self.model.stage2_loss(
+            predictions["context"], future, targets["trajectory_normalized"].float(),
+            features["history_actions"].float(), features["ego_state"].float(),
+        )
+        self.last_logs = logs
+        return loss
+
+    def get_optimizers(self) -> Dict[str, Any]:
+        cfg = self._config
+        lrs = {"encoder": cfg.lr_encoder, "scene_projector": cfg.lr_scene_projector, "predictor": cfg.lr_predictor}
+        groups = []
+        for group, named in self.model.parameter_groups().items():
+            decay = [p for n, p in named if not _no_weight_decay(n, p)]
+            no_decay = [p for n, p in named if _no_weight_decay(n, p)]
+            for params, wd, suffix in ((decay, cfg.weight_decay, ""), (no_decay, 0.0, "_no_decay")):
+                if params:
+                    groups.append({"params": params, "lr": lrs[group], "weight_decay": wd, "name": group + suffix})
+        optimizer = torch.optim.AdamW(groups, betas=(0.9, 0.999), eps=1e-8)
+        schedule = warmup_cosine(cfg.warmup_steps, cfg.total_steps, cfg.min_lr_ratio)
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
+
+    def get_training_callbacks(self) -> List[pl.Callback]:
+        cfg = self._config
+        return [EMATargetCallback(cfg.ema_momentum, cfg.ema_momentum), LossTermsCallback()]
+
+    def compute_trajectory(self, agent_input: AgentInput) -> Trajectory:
+        """Like NAVSIM's default, but on the model's device, under autocast on CUDA, with the
+        configured seed; poses come back to the CPU as numpy."""
+        self.eval()
+        features: Dict[str, Tensor] = {}
+        for builder in self.get_feature_builders():
+            features.update(builder.compute_features(agent_input))
+        features = {k: v.unsqueeze(0) for k, v in features.items()}
+        poses = self.sample_trajectories(features, [self._config.seed])[0, 0]
+        return Trajectory(poses.cpu().numpy().astype(np.float32), self._trajectory_sampling)
+
+    # ------------------------------------------------------------------ beyond NAVSIM
+    @torch.no_grad()
+    def sample_trajectories(self, features: Dict[str, Tensor], seeds: Sequence[int]) -> Tensor:
+        """Trajectories ``[B, S, 8, 3]`` in metres / radians, one per seed; the history is
+        encoded once and the seeds are a batch axis (seed k alone equals seed k in a batch)."""
+        device = self.device
+        features = {k: v.to(device, non_blocking=True) for k, v in features.items()}
+        with self._autocast():
+            z_ctx = self.model.encode_context(self._cameras(features, "cameras"))
+            actions = self.model.sample_actions(
+                z_ctx, features["history_actions"].float(), features["ego_state"].float(), seeds
+            )["actions"]
+        return self.normalizer.denormalize(actions.float())
+
+    @property
+    def device(self) -> torch.device:
+        return self.model.mask_token.device
+
+    @property
+    def config(self) -> WAJEPAAgentConfig:
+        return self._config
+
+    def _autocast(self):
+        dtype = self._config.autocast_dtype
+        if dtype is None or self.device.type != "cuda":
+            return nullcontext()
+        return torch.autocast("cuda", dtype=getattr(torch, dtype))
+
+    def _cameras(self, batch: Dict[str, Tensor], key: str) -> Tensor:
+        """uint8 camera clips ``[B, C, T, 3, H, W]`` on the model's device, decoding the JPEG
+        cache form inside forward when the builders stored it."""
+        if key in batch:
+            return batch[key].to(self.device, non_blocking=True)
+        if f"{key}_jpeg" in batch:
+            return decode_jpeg_payload(batch[f"{key}_jpeg"], batch[f"{key}_jpeg_len"], device=self.device)
+        raise KeyError(f"batch has neither {key!r} nor {key + '_jpeg'!r} (keys: {sorted(batch)})")
+
+    def _initialise_weights(self) -> None:
+        """Construction-time initialisation (NAVSIM never calls initialize() in training):
+        a Stage-1 checkpoint, else released V-JEPA 2 encoder weights, else random."""
+        cfg = self._config
+        if cfg.stage1_checkpoint:
+            load_stage1_into(self.model, cfg.stage1_checkpoint)
+        elif cfg.encoder_checkpoint:
+            load_vjepa2_encoder(cfg.encoder_checkpoint, self.model.encoder.backbone, key=cfg.encoder_checkpoint_key)
+            if self.model.target_encoder is not None:
+                self.model.target_encoder.load_state_dict(self.model.encoder.backbone.state_dict())
+            logger.info("initialised the encoder from %s [%s]", cfg.encoder_checkpoint, cfg.encoder_checkpoint_key)
+
+
+def load_stage1_into(model: WAJEPA, path: str) -> None:
+    """Initialise a Stage-2 model from a ``wajepa pretrain`` checkpoint (keys ``model.*``).
+
+    Everything Stage 1 trained must match (encoder, target encoder, mask token, predictor
+    context and future streams); only the Stage-2 action stream is new and stays at its
+    initialisation."""
+    ckpt = _torch_load(path)
+    state = ckpt.get("state_dict", ckpt) if isinstance(ckpt, dict) else None
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{path}: expected a Lightning checkpoint with a 'state_dict'")
+    state = {k[len("model."):]: v for k, v in state.items() if k.startswith("model.")}
+    if model.target_encoder is None:
+        state = {k: v for k, v in state.items() if not k.startswith("target_encoder.")}
+    new_in_stage2 = [k for k in model.state_dict() if model.predictor.is_action_parameter(k[len("predictor."):])] \
+        if hasattr(model.predictor, "is_action_parameter") else []
+    strict_load(model, state, f"Stage-1 checkpoint {path}", allow_missing=tuple(new_in_stage2) + ("cascade_future.",))
+    logger.info("initialised from the Stage-1 checkpoint %s", path)
+
+
+def _no_weight_decay(name: str, param: torch.nn.Parameter) -> bool:
+    """Norms, biases, embeddings and the mask token take no weight decay (V-JEPA 2)."""
+    return param.ndim <= 1 or name.endswith(".bias") or "embedding" in name or name.endswith("mask_token")
+
+
+def warmup_cosine(warmup_steps: int, total_steps: int, min_ratio: float):
+    """Linear warm-up to the base learning rate, then cosine decay to ``min_ratio`` of it."""
+
+    def factor(step: int) -> float:
+        if warmup_steps > 0 and step < warmup_steps:
+            return (step + 1) / warmup_steps
+        span = max(total_steps - warmup_steps, 1)
+        progress = min((step - warmup_steps) / span, 1.0)
+        return min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+    return factor

@@ -1,0 +1,62 @@
+"""Lightning callbacks returned by ``WAJEPAAgent.get_training_callbacks()``.
+
+NAVSIM's ``AgentLightningModule`` stores the agent as ``pl_module.agent`` and logs only the
+total loss, so the EMA update of the target encoder and the per-term losses live here.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import pytorch_lightning as pl
+
+from ..model.wajepa import ema_momentum
+
+
+def _find_model(pl_module: pl.LightningModule):
+    """The WAJEPA model inside NAVSIM's AgentLightningModule (``.agent.model``) or our own
+    Stage-1 module (``.model``)."""
+    holder = getattr(pl_module, "agent", pl_module)
+    return holder.model
+
+
+class EMATargetCallback(pl.Callback):
+    """EMA update theta_bar <- mu theta_bar + (1 - mu) theta after each optimiser step.
+
+    With gradient accumulation, Lightning calls ``on_train_batch_end`` for every micro-batch;
+    the update runs only when the global (optimiser) step has advanced.
+    """
+
+    def __init__(self, momentum_start: float = 0.99925, momentum_end: float = 0.99925, total_steps: int = 0):
+        self.momentum_start = momentum_start
+        self.momentum_end = momentum_end
+        self.total_steps = total_steps
+        self._last_step = -1
+        self.last_momentum = momentum_start
+
+    def on_train_batch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule, outputs: Any, batch: Any,
+                           batch_idx: int) -> None:
+        step = trainer.global_step
+        if step == self._last_step:
+            return
+        self._last_step = step
+        total = self.total_steps or int(getattr(trainer, "estimated_stepping_batches", 0) or 0)
+        self.last_momentum = ema_momentum(step, total, self.momentum_start, self.momentum_end)
+        _find_model(pl_module).update_target_encoder(self.last_momentum)
+        pl_module.log("train/ema_momentum", self.last_momentum, on_step=True, on_epoch=False)
+
+    def state_dict(self) -> dict:
+        return {"last_step": self._last_step}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        self._last_step = int(state_dict.get("last_step", -1))
+
+
+class LossTermsCallback(pl.Callback):
+    """Logs the agent's last per-term losses (future, action) next to NAVSIM's total loss."""
+
+    def on_train_batch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule, outputs: Any, batch: Any,
+                           batch_idx: int) -> None:
+        holder = getattr(pl_module, "agent", pl_module)
+        for name, value in getattr(holder, "last_logs", {}).items():
+            pl_module.log(f"train/{name}", value, on_step=True, on_epoch=True)

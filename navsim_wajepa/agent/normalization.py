@@ -1,0 +1,140 @@
+"""Action normalisation Norm / Norm^-1 of (x, y, heading) trajectories, and the
+``wajepa action-stats`` command that computes its statistics.
+
+Statistics are a per-step, per-channel mean and standard deviation ``[K, 3]`` (a ``[3]``
+pair broadcasts over steps). Per-step statistics matter for flow matching: the noise
+eps ~ N(0, I) should have the scale of every coordinate of the data end of the path, and the
+spread of x at +4 s is many times that at +0.5 s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gzip
+import json
+import os
+import pickle
+import sys
+import tempfile
+from pathlib import Path
+from typing import Iterable, List, Optional, Sequence, Union
+
+import numpy as np
+import torch
+from torch import Tensor
+
+ArrayLike = Union[Sequence[float], Sequence[Sequence[float]], np.ndarray, Tensor]
+MIN_STD = 1e-3
+
+
+class ActionNormalizer:
+    """Norm(y) = (y - mean) / std and Norm^-1(y_bar) = y_bar * std + mean, per step and channel."""
+
+    def __init__(self, mean: ArrayLike, std: ArrayLike):
+        self.mean = torch.as_tensor(np.asarray(mean, dtype=np.float32))
+        self.std = torch.as_tensor(np.asarray(std, dtype=np.float32))
+        if self.mean.shape != self.std.shape or self.mean.shape[-1] != 3 or self.mean.dim() not in (1, 2):
+            raise ValueError(
+                f"action_mean / action_std must both have shape [3] or [K, 3], got {tuple(self.mean.shape)} "
+                f"and {tuple(self.std.shape)}"
+            )
+        if not torch.isfinite(self.mean).all() or not torch.isfinite(self.std).all() or (self.std <= 0).any():
+            raise ValueError("action_std must be finite and positive, and action_mean finite")
+
+    def _stats(self, like: Tensor):
+        mean, std = self.mean.to(like.device, like.dtype), self.std.to(like.device, like.dtype)
+        if mean.dim() == 2 and like.shape[-2] != mean.shape[0]:
+            raise ValueError(f"trajectory has {like.shape[-2]} steps, the normalisation statistics have {mean.shape[0]}")
+        return mean, std
+
+    def normalize(self, trajectory: Tensor) -> Tensor:
+        """Eq. Norm(Y_{H+1:H+K}): metres/radians -> normalised action space."""
+        mean, std = self._stats(trajectory)
+        return (trajectory - mean) / std
+
+    def denormalize(self, actions: Tensor) -> Tensor:
+        """Eq. Y_hat = Norm^-1(Y_bar_hat): normalised action space -> metres/radians."""
+        mean, std = self._stats(actions)
+        return actions * std + mean
+
+
+def compute_action_stats(trajectories: Iterable[np.ndarray]) -> dict:
+    """Mean and standard deviation per step and channel over ``[K, 3]`` trajectories."""
+    stacked = np.stack([np.asarray(t, dtype=np.float64) for t in trajectories])
+    if stacked.ndim != 3 or stacked.shape[-1] != 3:
+        raise ValueError(f"expected trajectories of shape [K, 3], got a stack of shape {stacked.shape}")
+    if not np.isfinite(stacked).all():
+        raise ValueError("non-finite values in the trajectories")
+    std = np.maximum(stacked.std(axis=0), MIN_STD)
+    return {"num_samples": int(stacked.shape[0]), "action_mean": stacked.mean(axis=0).round(6).tolist(),
+            "action_std": std.round(6).tolist()}
+
+
+def _trajectories_from_logs(log_dir: Path, num_poses: int, num_history: int, frame_interval: int) -> List[np.ndarray]:
+    from ..data.openscene import load_log, future_trajectory_from_frames
+
+    out = []
+    logs = sorted(log_dir.glob("*.pkl"))
+    if not logs:
+        raise FileNotFoundError(f"no OpenScene logs (*.pkl) in {log_dir}")
+    for path in logs:
+        frames = load_log(path)
+        for start in range(0, len(frames) - num_history - num_poses + 1, frame_interval):
+            window = frames[start:start + num_history + num_poses]
+            out.append(future_trajectory_from_frames(window, num_history, num_poses))
+    return out
+
+
+def _trajectories_from_cache(cache_dir: Path, target_name: str, key: str) -> List[np.ndarray]:
+    files = sorted(cache_dir.glob(f"*/*/{target_name}.gz"))
+    if not files:
+        raise FileNotFoundError(f"no NAVSIM cache files '<log>/<token>/{target_name}.gz' under {cache_dir}")
+    out = []
+    for path in files:
+        try:
+            with gzip.open(path, "rb") as f:
+                data = pickle.load(f)
+        except Exception as exc:  # corrupt cache file
+            raise ValueError(f"cannot read NAVSIM cache file {path}: {exc}") from exc
+        if key not in data:
+            raise KeyError(f"cache file {path} has no key {key!r} (keys: {sorted(data)})")
+        out.append(np.asarray(data[key], dtype=np.float64))
+    return out
+
+
+def action_stats_cli(argv: Optional[List[str]] = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="wajepa action-stats",
+        description="Compute the trajectory normalisation statistics (action_mean, action_std) of the agent config "
+                    "from OpenScene logs or from a NAVSIM training cache.",
+    )
+    src = parser.add_mutually_exclusive_group(required=True)
+    src.add_argument("--logs", type=Path, help="navsim_logs/<split> folder of OpenScene log pickles")
+    src.add_argument("--cache", type=Path, help="NAVSIM training cache (cache_path of run_dataset_caching)")
+    parser.add_argument("--num-poses", type=int, default=8)
+    parser.add_argument("--num-history", type=int, default=4)
+    parser.add_argument("--frame-interval", type=int, default=1)
+    parser.add_argument("--target-name", default="wa_jepa_target", help="target builder unique name in the cache")
+    parser.add_argument("--key", default="trajectory", help="cache key of the metric trajectory")
+    parser.add_argument("--out", type=Path, help="write the statistics as JSON here (atomically)")
+    args = parser.parse_args(argv)
+    if args.logs is not None:
+        trajs = _trajectories_from_logs(args.logs, args.num_poses, args.num_history, args.frame_interval)
+    else:
+        trajs = _trajectories_from_cache(args.cache, args.target_name, args.key)
+    stats = compute_action_stats(trajs)
+    text = json.dumps(stats, indent=2)
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=args.out.parent, prefix=f".{args.out.name}.")
+        with os.fdopen(fd, "w") as f:
+            f.write(text + "\n")
+        os.replace(tmp, args.out)
+    print(text)
+    print(
+        "\n# paste into the agent config (hydra overrides):\n"
+        f"# 'agent.config.action_mean={json.dumps(stats['action_mean'])}' "
+        f"'agent.config.action_std={json.dumps(stats['action_std'])}'",
+        file=sys.stderr,
+    )
+    return 0

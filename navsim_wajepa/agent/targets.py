@@ -1,0 +1,60 @@
+"""Target builder: NAVSIM ``Scene`` -> training targets (cache file ``wa_jepa_target.gz``).
+
+- ``trajectory``: float32 ``[8, 3]`` future poses (x, y, heading) at +0.5 .. +4.0 s in the
+  current ego frame (metres / radians), from ``Scene.get_future_trajectory``;
+- ``trajectory_normalized``: float32 ``[8, 3]`` = Norm(trajectory) with the agent config's
+  statistics (what the action flow is trained on);
+- ``future_cameras`` (or its JPEG payload): uint8 ``[C, 8, 3, 256, 512]``, the future frames of
+  the same cameras, from which the EMA target encoder builds the latent targets Z*. Only when
+  the model has a future objective (``future_objective != none``).
+"""
+
+from __future__ import annotations
+
+from typing import Dict
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..data.cameras import stack_views
+from ..devkit import AbstractTargetBuilder, Scene
+from .config import WAJEPAAgentConfig
+from .features import camera_features
+from .normalization import ActionNormalizer
+
+NUM_TRAJECTORY_POSES = 8
+
+
+class WAJEPATargetBuilder(AbstractTargetBuilder):
+    def __init__(self, config: WAJEPAAgentConfig):
+        self._config = config
+        self._normalizer = ActionNormalizer(config.action_mean, config.action_std)
+
+    def get_unique_name(self) -> str:
+        return "wa_jepa_target"
+
+    def compute_targets(self, scene: Scene) -> Dict[str, Tensor]:
+        cfg = self._config
+        poses = np.asarray(scene.get_future_trajectory(NUM_TRAJECTORY_POSES).poses, dtype=np.float64)
+        if poses.shape != (NUM_TRAJECTORY_POSES, 3) or not np.isfinite(poses).all():
+            raise ValueError(
+                f"scene {scene.scene_metadata.initial_token}: future trajectory must be finite with shape "
+                f"({NUM_TRAJECTORY_POSES}, 3), got {poses.shape}"
+            )
+        trajectory = torch.from_numpy(poses.astype(np.float32))
+        targets: Dict[str, Tensor] = {
+            "trajectory": trajectory,
+            "trajectory_normalized": self._normalizer.normalize(trajectory),
+        }
+        if cfg.future_objective != "none":
+            nh = scene.scene_metadata.num_history_frames
+            future_frames = scene.frames[nh:nh + cfg.future_frames]
+            if len(future_frames) < cfg.future_frames:
+                raise ValueError(
+                    f"scene {scene.scene_metadata.initial_token} has {len(future_frames)} future frames, the "
+                    f"latent targets need {cfg.future_frames} (scene_filter.num_future_frames >= {cfg.future_frames})"
+                )
+            clips = stack_views([f.cameras for f in future_frames], cfg.cameras, cfg.image_size)
+            targets.update(camera_features("future_cameras", clips, cfg))
+        return targets

@@ -1,0 +1,8 @@
+# Ablation (c), row 3: joint predictor without future-latent supervision.
+defaults:
+  - wa_jepa_agent
+  - _self_
+
+config:
+  stage2_design: joint
+  future_objective: none

@@ -1,0 +1,8 @@
+# Ablation (c), row 4: joint predictor with direct regression of the future latents instead of flow matching.
+defaults:
+  - wa_jepa_agent
+  - _self_
+
+config:
+  stage2_design: joint
+  future_objective: regression

@@ -1,0 +1,498 @@
+"""WA-JEPA models: Stage-1 hybrid future-masked pre-training and the Stage-2 joint
+future-action model, their losses, the EMA target encoder and planning inference.
+
+One class, :class:`WAJEPA`, holds every trainable piece:
+
+- ``encoder``: the multi-view V-JEPA 2 encoder E_theta (shared ViT over cameras, camera and
+  temporal embeddings added after it);
+- ``target_encoder``: the EMA copy E_theta_bar of the ViT (built only when the model trains);
+- ``mask_token``: the learnable Z_mask used by the fill-and-scatter Phi;
+- ``predictor``: the MMDiT-style joint predictor (streams ``context``, ``future`` and, in
+  Stage 2, ``action``; its ``scene_projector`` maps encoder width to predictor width).
+
+Stage 1 (``stage=1``) trains the future stream only; Stage 2 adds the action stream and is
+initialised from a Stage-1 checkpoint. Every loss below is one function named after the
+paper's equation.
+
+Target normalisation: like V-JEPA 2 we apply a non-affine LayerNorm over the channel axis of
+the target encoder's output (on top of its own final LayerNorm), so that the regression
+target has unit scale per token; the flow noise eps ~ N(0, I) then has the same scale as the
+data end of the path.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from . import encoder as encoder_lib
+from .flow import euler_sample, interpolate, make_noise, sample_flow_time, seed_generators
+from .masking import MaskingConfig, fill_and_scatter, masked_mse, sample_future_masks
+from .multiview import MultiViewEncoder
+from .predictor import PredictorConfig, build_predictor
+
+FUTURE_OBJECTIVES = ("flow", "regression", "none")
+STAGE2_DESIGNS = ("joint", "cascaded")
+
+
+@dataclass
+class WAJEPAConfig:
+    """Everything that defines a WA-JEPA model. Defaults are the paper's recipe."""
+
+    stage: int = 2
+    # -- encoder (V-JEPA 2 ViT-L/16, tubelet 2)
+    encoder_arch: str = "vit_large"
+    encoder_overrides: Dict[str, object] = field(default_factory=dict)  # e.g. {"embed_dim": 64} for tests
+    activation_checkpointing: bool = False
+    num_cameras: int = 4
+    history_frames: int = 4
+    future_frames: int = 8
+    image_size: Tuple[int, int] = (256, 512)  # (H, W)
+    # -- predictor (MMDiT); the paper does not state its size: ours is a ViT-B sized predictor
+    predictor_width: int = 768
+    predictor_depth: int = 12
+    predictor_heads: int = 12
+    predictor_mlp_ratio: float = 4.0
+    causal_context: bool = True
+    # -- flow matching
+    future_objective: str = "flow"  # flow | regression (ablation c, "Reg.") | none (joint, no future loss)
+    time_sampling: str = "logit_normal"
+    time_mean: float = 0.0
+    time_std: float = 1.0
+    num_sampling_steps: int = 4
+    # -- Stage 1 masking (Stage 2 always uses Full-mask)
+    masking: MaskingConfig = field(default_factory=MaskingConfig)
+    # -- Stage 2
+    stage2_design: str = "joint"  # joint | cascaded (ablation c, first two rows)
+    lambda_future: float = 1.0
+    lambda_act: float = 1.0
+    action_dim: int = 3
+    num_action_steps: int = 8
+    ego_state_dim: int = 8
+    # -- EMA target encoder (V-JEPA 2: constant 0.99925)
+    ema_momentum_start: float = 0.99925
+    ema_momentum_end: float = 0.99925
+
+    def __post_init__(self) -> None:
+        if isinstance(self.masking, dict):
+            self.masking = MaskingConfig(**self.masking)
+        self.image_size = tuple(int(v) for v in self.image_size)  # type: ignore[assignment]
+        if self.stage not in (1, 2):
+            raise ValueError(f"WAJEPAConfig.stage must be 1 or 2, got {self.stage!r}")
+        if self.future_objective not in FUTURE_OBJECTIVES:
+            raise ValueError(f"WAJEPAConfig.future_objective must be one of {FUTURE_OBJECTIVES}, got {self.future_objective!r}")
+        if self.stage2_design not in STAGE2_DESIGNS:
+            raise ValueError(f"WAJEPAConfig.stage2_design must be one of {STAGE2_DESIGNS}, got {self.stage2_design!r}")
+        if self.stage == 1 and self.future_objective == "none":
+            raise ValueError("Stage 1 trains only the future objective: future_objective='none' needs stage=2")
+        for name in ("history_frames", "future_frames"):
+            if getattr(self, name) % 2:
+                raise ValueError(f"WAJEPAConfig.{name} must be even (tubelet size 2), got {getattr(self, name)}")
+
+    @property
+    def has_future_stream(self) -> bool:
+        """Cascaded designs run the action stream without joint future tokens."""
+        return self.stage == 1 or self.stage2_design == "joint"
+
+    @property
+    def needs_targets(self) -> bool:
+        """Whether training builds future latent targets (and thus the EMA target encoder)."""
+        return self.future_objective != "none"
+
+    def to_dict(self) -> Dict[str, object]:
+        return asdict(self)
+
+
+def build_vit(cfg: WAJEPAConfig) -> encoder_lib.VJEPA2Encoder:
+    factories = {"vit_tiny": encoder_lib.vit_tiny, "vit_large": encoder_lib.vit_large,
+                 "vit_huge": encoder_lib.vit_huge, "vit_giant": encoder_lib.vit_giant}
+    if cfg.encoder_arch not in factories:
+        raise ValueError(f"encoder_arch must be one of {sorted(factories)}, got {cfg.encoder_arch!r}")
+    return factories[cfg.encoder_arch](activation_checkpointing=cfg.activation_checkpointing, **cfg.encoder_overrides)
+
+
+def normalize_target(latents: Tensor) -> Tensor:
+    """V-JEPA 2 target normalisation: non-affine LayerNorm over channels of sg(E_bar(x))."""
+    return F.layer_norm(latents, (latents.shape[-1],))
+
+
+def future_loss(pred: Tensor, target: Tensor, mask: Optional[Tensor] = None) -> Tensor:
+    """Eq. L_future (= L_Stage1): (1/N) || Z_hat_future - sg(Z*_future) ||_2^2 over the N future
+    tokens in the loss (the masked ones; every future token under Full-mask)."""
+    target = target.detach()
+    if mask is None:
+        return F.mse_loss(pred.float(), target.float())
+    return masked_mse(pred.float(), target.float(), mask)
+
+
+def action_loss(pred: Tensor, target: Tensor) -> Tensor:
+    """Eq. L_act: (1/K) sum_k || y_hat_k - y_k ||_2^2 in the normalised action space (mean over
+    the 3 channels as well, so the scale does not depend on the action width)."""
+    return F.mse_loss(pred.float(), target.float())
+
+
+def stage2_loss(l_future: Tensor, l_act: Tensor, lambda_future: float, lambda_act: float) -> Tensor:
+    """Eq. L_Stage2 = lambda_future L_future + lambda_act L_act."""
+    return lambda_future * l_future + lambda_act * l_act
+
+
+def ema_update(target: nn.Module, online: nn.Module, momentum: float) -> None:
+    """EMA of the target encoder: theta_bar <- mu theta_bar + (1 - mu) theta."""
+    with torch.no_grad():
+        t_params = list(target.parameters())
+        o_params = [p.detach().to(t.dtype) for p, t in zip(online.parameters(), t_params)]
+        torch._foreach_mul_(t_params, momentum)
+        torch._foreach_add_(t_params, o_params, alpha=1.0 - momentum)
+
+
+def ema_momentum(step: int, total_steps: int, start: float, end: float) -> float:
+    """Linear momentum schedule from ``start`` to ``end`` over ``total_steps`` (V-JEPA 2)."""
+    if total_steps <= 0 or start == end:
+        return end
+    frac = min(max(step / total_steps, 0.0), 1.0)
+    return start + (end - start) * frac
+
+
+class WAJEPA(nn.Module):
+    """The WA-JEPA world-action model (Stage 1 or Stage 2 by ``cfg.stage``).
+
+    Inputs are uint8 or float camera clips ``[B, C, T, 3, H, W]`` in the view order of the data
+    (left, front, right, rear by default). History actions are ``[B, H, 3]`` poses in the
+    current ego frame, the ego state ``[B, 8]`` is (velocity 2, acceleration 2, command 4), and
+    actions are the normalised future poses ``[B, K, 3]``.
+    """
+
+    def __init__(self, cfg: WAJEPAConfig, build_target_encoder: bool = True):
+        super().__init__()
+        self.cfg = cfg
+        vit = build_vit(cfg)
+        h, w = cfg.image_size
+        self.history_grid = vit.token_grid(cfg.history_frames, h, w)
+        self.future_grid = vit.token_grid(cfg.future_frames, h, w)
+        self.encoder = MultiViewEncoder(
+            vit, num_cameras=cfg.num_cameras, max_time_tokens=self.history_grid[0] + self.future_grid[0]
+        )
+        dim = vit.embed_dim
+        self.embed_dim = dim
+        self.target_encoder: Optional[nn.Module] = None
+        if build_target_encoder and cfg.needs_targets:
+            self.target_encoder = copy.deepcopy(vit)
+            self.target_encoder.requires_grad_(False)
+        self.mask_token = nn.Parameter(torch.zeros(dim))
+        nn.init.trunc_normal_(self.mask_token, std=0.02)
+        self.predictor = build_predictor(self._predictor_config(dim))
+        # The cascaded ablation (table c, row 2) has a separate future predictor: a predictor
+        # with a future stream and no action tokens, whose predicted latents feed the action
+        # predictor as extra (detached) context.
+        self.cascade_future: Optional[nn.Module] = None
+        if cfg.stage == 2 and cfg.stage2_design == "cascaded" and cfg.needs_targets:
+            future_cfg = self._predictor_config(dim)
+            future_cfg.context_grid = tuple(self.history_grid)
+            future_cfg.action_stream = False
+            future_cfg.future_stream = True
+            self.cascade_future = build_predictor(future_cfg)
+
+    # ------------------------------------------------------------------ construction
+    def _predictor_config(self, dim: int) -> PredictorConfig:
+        cfg = self.cfg
+        context_grid = self.history_grid
+        if cfg.stage == 2 and cfg.stage2_design == "cascaded" and cfg.needs_targets:
+            # The cascaded baseline injects sg(predicted future latents) as extra context tokens.
+            context_grid = (self.history_grid[0] + self.future_grid[0],) + tuple(self.history_grid[1:])
+        return PredictorConfig(
+            width=cfg.predictor_width,
+            depth=cfg.predictor_depth,
+            num_heads=cfg.predictor_heads,
+            mlp_ratio=cfg.predictor_mlp_ratio,
+            scene_dim=dim,
+            target_dim=dim,
+            num_cameras=cfg.num_cameras,
+            context_grid=tuple(context_grid),
+            future_grid=tuple(self.future_grid),
+            causal_context=cfg.causal_context,
+            action_stream=cfg.stage == 2,
+            future_stream=cfg.has_future_stream,
+            num_action_steps=cfg.num_action_steps,
+            action_dim=cfg.action_dim,
+            history_steps=cfg.history_frames,
+            history_dim=cfg.action_dim,
+            ego_state_dim=cfg.ego_state_dim,
+        )
+
+    @property
+    def num_future_tokens(self) -> int:
+        return self.cfg.num_cameras * math.prod(self.future_grid)
+
+    def parameter_groups(self) -> Dict[str, List[Tuple[str, nn.Parameter]]]:
+        """Named trainable parameters split as the paper's learning rates are: ``encoder`` (the
+        ViT), ``scene_projector`` (encoder width -> predictor width), ``predictor`` (the rest)."""
+        groups: Dict[str, List[Tuple[str, nn.Parameter]]] = {"encoder": [], "scene_projector": [], "predictor": []}
+        for name, param in self.named_parameters():
+            if not param.requires_grad or name.startswith("target_encoder."):
+                continue
+            if name.startswith("encoder.backbone."):
+                groups["encoder"].append((name, param))
+            elif ".scene_projector." in f".{name}":
+                groups["scene_projector"].append((name, param))
+            else:
+                groups["predictor"].append((name, param))
+        return groups
+
+    # ------------------------------------------------------------------ encoders
+    def encode_context(self, history: Tensor) -> Tensor:
+        """Eq. Z_ctx = E_theta(X_{1:H}): tokens ``[B, C * N_h, D]`` of the history clip."""
+        tokens = self.encoder(history)
+        return tokens.flatten(1, -2)
+
+    @torch.no_grad()
+    def future_targets(self, future: Tensor) -> Tensor:
+        """Eq. Z*_future = E_theta_bar(X_{H+1:H+K}): EMA target tokens ``[B, C * N_f, D]`` of the
+        unmasked future clip, encoded on its own with RoPE times after the history
+        (``time_offset``), layer-normed as V-JEPA 2 does, without gradient."""
+        if self.target_encoder is None:
+            raise RuntimeError("this WAJEPA was built without a target encoder (inference only)")
+        tokens = self.encoder(
+            future, time_offset=self.history_grid[0], backbone=self.target_encoder, add_embeddings=False
+        )
+        return normalize_target(tokens.flatten(1, -2)).detach()
+
+    def future_condition(self, future: Optional[Tensor], masks) -> Tensor:
+        """Eq. Z_cond^(m) = Phi^(m)(Z_mask, E_theta(X_{H+1:H+K}, M^(m))): learnable mask tokens
+        everywhere, with the online encoder's visible future tokens (Patch-mask rows only)
+        scattered back to their positions. Under Full-mask it is all mask tokens."""
+        visible = None
+        if masks is not None and masks.patch_rows.numel() > 0 and masks.keep.shape[-1] > 0:
+            assert future is not None
+            visible = self.encoder(
+                future.index_select(0, masks.patch_rows), keep=masks.keep, time_offset=self.history_grid[0]
+            )
+        return fill_and_scatter(self.mask_token, visible, masks)
+
+    def full_mask_condition(self, batch_size: int) -> Tensor:
+        """Z_cond^(full): every future position holds the learnable mask token."""
+        return self.mask_token.view(1, 1, -1).expand(batch_size, self.num_future_tokens, -1)
+
+    # ------------------------------------------------------------------ Stage 1
+    def stage1_loss(self, history: Tensor, future: Tensor, generator: Optional[torch.Generator] = None
+                    ) -> Tuple[Tensor, Dict[str, Tensor]]:
+        """Stage-1 hybrid future-masked pre-training step: returns L_Stage1 and logs."""
+        batch = history.shape[0]
+        z_ctx = self.encode_context(history)
+        targets = self.future_targets(future)
+        masks = sample_future_masks(
+            batch, self.cfg.num_cameras, tuple(self.future_grid), self.cfg.masking, generator=generator,
+            device=history.device,
+        )
+        z_cond = self.future_condition(future, masks)
+        target_mask = masks.target.flatten(1)
+        pred, t = self._predict_future(z_ctx, z_cond, targets, generator)
+        loss = future_loss(pred, targets, target_mask)
+        logs = {
+            "loss_future": loss.detach(),
+            "masked_tokens": target_mask.float().sum(1).mean(),
+            "full_mask_fraction": (target_mask.all(dim=1)).float().mean(),
+        }
+        self._last_prediction = (pred.detach(), targets, t)
+        return loss, logs
+
+    def _predict_future(self, z_ctx: Tensor, z_cond: Tensor, targets: Tensor,
+                        generator: Optional[torch.Generator]) -> Tuple[Tensor, Optional[Tensor]]:
+        """One training prediction of the clean future latents (flow: from Z_t at a sampled t;
+        regression: directly from Z_ctx and Z_cond, no noise)."""
+        batch = z_ctx.shape[0]
+        if self.cfg.future_objective == "flow":
+            t = self._sample_time(batch, z_ctx.device, generator)
+            noise = torch.randn(targets.shape, device=targets.device, dtype=targets.dtype, generator=generator)
+            z_t = interpolate(targets, noise, t)
+            out = self.predictor(z_ctx, t, future_cond=z_cond, z_t=z_t)
+            return out.future, t
+        t = torch.ones(batch, device=z_ctx.device)
+        out = self.predictor(z_ctx, t, future_cond=z_cond, z_t=None)
+        return out.future, None
+
+    def _sample_time(self, batch: int, device: torch.device, generator: Optional[torch.Generator]) -> Tensor:
+        return sample_flow_time(
+            batch, device, mode=self.cfg.time_sampling, mean=self.cfg.time_mean, std=self.cfg.time_std,
+            generator=generator,
+        )
+
+    # ------------------------------------------------------------------ Stage 2
+    def stage2_loss(self, z_ctx: Tensor, future: Optional[Tensor], actions: Tensor, history_actions: Tensor,
+                    ego_state: Tensor, generator: Optional[torch.Generator] = None
+                    ) -> Tuple[Tensor, Dict[str, Tensor]]:
+        """Stage-2 step on a pre-encoded context (DESIGN.md 5.1): returns L_Stage2 and logs.
+
+        Full-mask only: future images build the targets Z* and are never seen by the predictor.
+        The action path uses the same linear flow in the normalised action space with the same
+        flow time t as the future latents."""
+        if self.cfg.stage != 2:
+            raise RuntimeError("stage2_loss needs a Stage-2 model (cfg.stage=2)")
+        batch = z_ctx.shape[0]
+        device = z_ctx.device
+        t = self._sample_time(batch, device, generator)
+        y_noise = torch.randn(actions.shape, device=device, dtype=actions.dtype, generator=generator)
+        y_t = interpolate(actions, y_noise, t)
+        targets = self.future_targets(future) if self.cfg.needs_targets else None
+        if targets is not None and future is None:
+            raise ValueError("Stage-2 training with a future objective needs the future camera clip")
+
+        logs: Dict[str, Tensor] = {}
+        if self.cfg.stage2_design == "cascaded":
+            context = z_ctx
+            l_future = z_ctx.new_zeros(())
+            if targets is not None:
+                pred_future, _ = self._cascade_future(z_ctx, targets, t, generator)
+                l_future = future_loss(pred_future, targets)
+                context = self._cascade_context(z_ctx, pred_future.detach())
+            out = self.predictor(context, t, y_t=y_t, history_actions=history_actions, ego_state=ego_state)
+            l_act = action_loss(out.action, actions)
+        else:
+            z_cond = self.full_mask_condition(batch)
+            z_t = None
+            if targets is not None and self.cfg.future_objective == "flow":
+                noise = torch.randn(targets.shape, device=device, dtype=targets.dtype, generator=generator)
+                z_t = interpolate(targets, noise, t)
+            out = self.predictor(
+                z_ctx, t, future_cond=z_cond, z_t=z_t, y_t=y_t, history_actions=history_actions, ego_state=ego_state
+            )
+            l_act = action_loss(out.action, actions)
+            l_future = future_loss(out.future, targets) if targets is not None else z_ctx.new_zeros(())
+            if targets is not None:
+                self._last_prediction = (out.future.detach(), targets, t)
+        loss = stage2_loss(l_future, l_act, self.cfg.lambda_future if targets is not None else 0.0, self.cfg.lambda_act)
+        logs.update({"loss_future": l_future.detach(), "loss_action": l_act.detach()})
+        return loss, logs
+
+    def _cascade_future_predictor(self) -> nn.Module:
+        assert self.cascade_future is not None, "cascaded design without a future objective has no future predictor"
+        return self.cascade_future
+
+    def _cascade_future(self, z_ctx: Tensor, targets: Tensor, t: Tensor, generator) -> Tuple[Tensor, Tensor]:
+        predictor = self._cascade_future_predictor()
+        z_cond = self.full_mask_condition(z_ctx.shape[0])
+        if self.cfg.future_objective == "flow":
+            noise = torch.randn(targets.shape, device=targets.device, dtype=targets.dtype, generator=generator)
+            out = predictor(z_ctx, t, future_cond=z_cond, z_t=interpolate(targets, noise, t))
+        else:
+            out = predictor(z_ctx, torch.ones_like(t), future_cond=z_cond, z_t=None)
+        return out.future, t
+
+    def _cascade_context(self, z_ctx: Tensor, future_latents: Tensor) -> Tensor:
+        """Per camera, append the predicted future tokens after the history tokens in time."""
+        b, c = z_ctx.shape[0], self.cfg.num_cameras
+        hist = z_ctx.reshape(b, c, -1, z_ctx.shape[-1])
+        fut = future_latents.reshape(b, c, -1, future_latents.shape[-1]).to(hist.dtype)
+        return torch.cat([hist, fut], dim=2).flatten(1, 2)
+
+    # ------------------------------------------------------------------ inference
+    @torch.no_grad()
+    def sample_actions(self, z_ctx: Tensor, history_actions: Tensor, ego_state: Tensor, seeds: Sequence[int],
+                       return_future: bool = False) -> Dict[str, Tensor]:
+        """Planning inference: future latents and normalised actions start from Gaussian noise
+        and are integrated with ``num_sampling_steps`` Euler steps of the x-prediction.
+
+        ``seeds`` is a batch axis: each (scene, seed) pair draws its noise from a generator seeded
+        by that seed alone, so seed k gives the same sample alone, inside a batch of seeds, or in
+        any scene order. The causal context is encoded once per scene and its per-layer keys and
+        values are reused over all steps and seeds. Returns ``actions`` ``[B, S, K, 3]``
+        (normalised) and, with ``return_future``, ``future`` ``[B, S, N_f, D]``."""
+        if self.cfg.stage != 2:
+            raise RuntimeError("sample_actions needs a Stage-2 model (cfg.stage=2)")
+        seeds = [int(s) for s in seeds]
+        b, s = z_ctx.shape[0], len(seeds)
+        device = z_ctx.device
+        # Generator per (scene, seed), each seeded by the seed alone.
+        generators = [g for _ in range(b) for g in seed_generators(seeds, device)]
+        rep = lambda x: x.repeat_interleave(s, dim=0)  # noqa: E731  (sample-major: scene b, then its seeds)
+        hist, ego = rep(history_actions), rep(ego_state)
+        act_shape = (self.cfg.num_action_steps, self.cfg.action_dim)
+        sample_future = self.cfg.stage2_design == "joint" and self.cfg.future_objective == "flow"
+        fut_shape = (self.num_future_tokens, self.embed_dim)
+        # One noise draw per generator, future latents first, then actions, in a fixed order.
+        noise: Dict[str, Tensor] = {}
+        if sample_future or (self.cfg.stage2_design == "cascaded" and self.cfg.future_objective == "flow"):
+            noise["future"] = make_noise(fut_shape, generators, device, z_ctx.dtype)
+        noise["action"] = make_noise(act_shape, generators, device, z_ctx.dtype)
+
+        if self.cfg.stage2_design == "cascaded":
+            context = z_ctx
+            if self.cfg.needs_targets:
+                fut = self._sample_cascade_future(z_ctx, noise.get("future"), s)
+                context = self._cascade_context(rep(z_ctx), fut)
+                cache = self.predictor.encode_context(context) if self.cfg.causal_context else None
+            else:
+                cache = self.predictor.encode_context(z_ctx).repeat_interleave(s) if self.cfg.causal_context else None
+                context = rep(z_ctx)
+            ctx_arg = None if cache is not None else context
+
+            def predict(state: Dict[str, Tensor], t: Tensor) -> Dict[str, Tensor]:
+                out = self.predictor(ctx_arg, t, y_t=state["action"], history_actions=hist, ego_state=ego,
+                                     context_cache=cache)
+                return {"action": out.action}
+
+            result = euler_sample(predict, {"action": noise["action"]}, num_steps=self.cfg.num_sampling_steps)
+        else:
+            cond = self.full_mask_condition(b * s)
+            if self.cfg.causal_context:
+                cache, ctx_arg = self.predictor.encode_context(z_ctx).repeat_interleave(s), None
+            else:
+                cache, ctx_arg = None, rep(z_ctx)
+
+            def predict(state: Dict[str, Tensor], t: Tensor) -> Dict[str, Tensor]:
+                out = self.predictor(ctx_arg, t, future_cond=cond, z_t=state.get("future"), y_t=state["action"],
+                                     history_actions=hist, ego_state=ego, context_cache=cache)
+                clean = {"action": out.action}
+                if "future" in state:
+                    clean["future"] = out.future
+                return clean
+
+            state0 = {"action": noise["action"]}
+            if sample_future:
+                state0["future"] = noise["future"]
+            result = euler_sample(predict, state0, num_steps=self.cfg.num_sampling_steps)
+        out = {"actions": result["action"].reshape(b, s, *act_shape)}
+        if return_future and "future" in result:
+            out["future"] = result["future"].reshape(b, s, *fut_shape)
+        return out
+
+    def _sample_cascade_future(self, z_ctx: Tensor, noise: Optional[Tensor], s: int) -> Tensor:
+        predictor = self._cascade_future_predictor()
+        b = z_ctx.shape[0]
+        cond = self.full_mask_condition(b * s)
+        ctx = z_ctx.repeat_interleave(s, dim=0)
+        if self.cfg.future_objective == "regression" or noise is None:
+            return predictor(ctx, torch.ones(b * s, device=z_ctx.device), future_cond=cond, z_t=None).future
+
+        def predict(state: Dict[str, Tensor], t: Tensor) -> Dict[str, Tensor]:
+            return {"future": predictor(ctx, t, future_cond=cond, z_t=state["future"]).future}
+
+        return euler_sample(predict, {"future": noise}, num_steps=self.cfg.num_sampling_steps)["future"]
+
+    @torch.no_grad()
+    def predict_future_one_step(self, history: Tensor, future: Tensor, t: Optional[Tensor] = None,
+                                generator: Optional[torch.Generator] = None) -> Tuple[Tensor, Tensor]:
+        """Full-mask one-step x-prediction of the future latents at a sampled training time (flow)
+        or the direct prediction (regression), with the targets: the inputs of the paper's
+        temporal-representation metrics. Returns (prediction, target), both ``[B, C*N_f, D]``."""
+        z_ctx = self.encode_context(history)
+        targets = self.future_targets(future)
+        cond = self.full_mask_condition(z_ctx.shape[0])
+        if self.cfg.future_objective == "flow":
+            if t is None:
+                t = self._sample_time(z_ctx.shape[0], z_ctx.device, generator)
+            noise = torch.randn(targets.shape, device=targets.device, dtype=targets.dtype, generator=generator)
+            pred = self.predictor(z_ctx, t, future_cond=cond, z_t=interpolate(targets, noise, t)).future
+        else:
+            pred = self.predictor(z_ctx, torch.ones(z_ctx.shape[0], device=z_ctx.device), future_cond=cond).future
+        return pred, targets
+
+    def update_target_encoder(self, momentum: float) -> None:
+        """EMA update of E_theta_bar from E_theta's ViT, after an optimiser step."""
+        if self.target_encoder is not None:
+            ema_update(self.target_encoder, self.encoder.backbone, momentum)
