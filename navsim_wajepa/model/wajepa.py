@@ -223,6 +223,9 @@ class WAJEPA(nn.Module):
             history_steps=cfg.history_frames,
             history_dim=cfg.action_dim,
             ego_state_dim=cfg.ego_state_dim,
+            # Regression and "no future objective" never feed noisy latents Z_t; building the
+            # input projection anyway would leave parameters unused (DDP refuses those).
+            noisy_future_input=cfg.future_objective == "flow",
         )
 
     @property
