@@ -8,8 +8,8 @@ noises the targets, runs the joint predictor and returns L_Stage2, reusing the e
 
 from __future__ import annotations
 
+import dataclasses
 import logging
-import math
 from contextlib import nullcontext
 from typing import Any, Dict, List, Optional, Sequence, Union
 
@@ -22,6 +22,7 @@ from ..data.cameras import decode_jpeg_payload
 from ..devkit import AbstractAgent, AgentInput, SensorConfig, Trajectory, TrajectorySampling
 from ..model.checkpoint import CheckpointError, load_vjepa2_encoder
 from ..model.wajepa import WAJEPA
+from ..train.optim import build_optimizer
 from .callbacks import EMATargetCallback, LossTermsCallback
 from .config import WAJEPAAgentConfig
 from .features import WAJEPAFeatureBuilder
@@ -149,18 +150,8 @@ class WAJEPAAgent(AbstractAgent):
 
     def get_optimizers(self) -> Dict[str, Any]:
         cfg = self._config
-        lrs = {"encoder": cfg.lr_encoder, "scene_projector": cfg.lr_scene_projector, "predictor": cfg.lr_predictor}
-        groups = []
-        for group, named in self.model.parameter_groups().items():
-            decay = [p for n, p in named if not _no_weight_decay(n, p)]
-            no_decay = [p for n, p in named if _no_weight_decay(n, p)]
-            for params, wd, suffix in ((decay, cfg.weight_decay, ""), (no_decay, 0.0, "_no_decay")):
-                if params:
-                    groups.append({"params": params, "lr": lrs[group], "weight_decay": wd, "name": group + suffix})
-        optimizer = torch.optim.AdamW(groups, betas=(0.9, 0.999), eps=1e-8)
-        schedule = warmup_cosine(cfg.warmup_steps, cfg.total_steps, cfg.min_lr_ratio)
-        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)
-        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
+        return build_optimizer(self.model, cfg.lr_encoder, cfg.lr_scene_projector, cfg.lr_predictor,
+                               cfg.weight_decay, cfg.warmup_steps, cfg.total_steps, cfg.min_lr_ratio)
 
     def get_training_callbacks(self) -> List[pl.Callback]:
         cfg = self._config
@@ -193,7 +184,7 @@ class WAJEPAAgent(AbstractAgent):
 
     @property
     def device(self) -> torch.device:
-        return self.model.mask_token.device
+        return next(self.model.parameters()).device
 
     @property
     def config(self) -> WAJEPAAgentConfig:
@@ -240,25 +231,12 @@ def load_stage1_into(model: WAJEPA, path: str) -> None:
     state = {k[len("model."):]: v for k, v in state.items() if k.startswith("model.")}
     if model.target_encoder is None:
         state = {k: v for k, v in state.items() if not k.startswith("target_encoder.")}
-    new_in_stage2 = [k for k in model.state_dict() if model.predictor.is_action_parameter(k[len("predictor."):])] \
-        if hasattr(model.predictor, "is_action_parameter") else []
-    strict_load(model, state, f"Stage-1 checkpoint {path}", allow_missing=tuple(new_in_stage2) + ("cascade_future.",))
+    # The keys Stage 1 does not have (the action stream) are exactly those a Stage-1 model of
+    # the same configuration lacks; build one on the meta device to list them.
+    stage1_cfg = dataclasses.replace(model.cfg, stage=1, stage2_design="joint",
+                                     future_objective="flow" if model.cfg.future_objective == "none" else model.cfg.future_objective)
+    with torch.device("meta"):
+        stage1_keys = set(WAJEPA(stage1_cfg, build_target_encoder=False).state_dict())
+    new_in_stage2 = tuple(k for k in model.state_dict() if k not in stage1_keys and not k.startswith("target_encoder."))
+    strict_load(model, state, f"Stage-1 checkpoint {path}", allow_missing=new_in_stage2)
     logger.info("initialised from the Stage-1 checkpoint %s", path)
-
-
-def _no_weight_decay(name: str, param: torch.nn.Parameter) -> bool:
-    """Norms, biases, embeddings and the mask token take no weight decay (V-JEPA 2)."""
-    return param.ndim <= 1 or name.endswith(".bias") or "embedding" in name or name.endswith("mask_token")
-
-
-def warmup_cosine(warmup_steps: int, total_steps: int, min_ratio: float):
-    """Linear warm-up to the base learning rate, then cosine decay to ``min_ratio`` of it."""
-
-    def factor(step: int) -> float:
-        if warmup_steps > 0 and step < warmup_steps:
-            return (step + 1) / warmup_steps
-        span = max(total_steps - warmup_steps, 1)
-        progress = min((step - warmup_steps) / span, 1.0)
-        return min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
-
-    return factor

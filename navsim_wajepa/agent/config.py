@@ -44,7 +44,7 @@ class WAJEPAAgentConfig:
 
     # -- initialisation (applied at construction: NAVSIM never calls initialize() in training)
     encoder_checkpoint: Optional[str] = None  # V-JEPA 2 .pt or Hugging Face dir / .safetensors
-    encoder_checkpoint_key: str = "target_encoder"
+    encoder_checkpoint_key: str = "encoder"
     stage1_checkpoint: Optional[str] = None  # a `wajepa pretrain` checkpoint (.ckpt)
 
     # -- action normalisation (run `wajepa action-stats` on your training split and paste here)

@@ -184,8 +184,11 @@ class WAJEPA(nn.Module):
         if build_target_encoder and cfg.needs_targets:
             self.target_encoder = copy.deepcopy(vit)
             self.target_encoder.requires_grad_(False)
-        self.mask_token = nn.Parameter(torch.zeros(dim))
-        nn.init.trunc_normal_(self.mask_token, std=0.02)
+        # Z_mask exists wherever a future stream does (the action-only cascade has none).
+        self.mask_token: Optional[nn.Parameter] = None
+        if cfg.has_future_stream or (cfg.stage2_design == "cascaded" and cfg.needs_targets):
+            self.mask_token = nn.Parameter(torch.zeros(dim))
+            nn.init.trunc_normal_(self.mask_token, std=0.02)
         self.predictor = build_predictor(self._predictor_config(dim))
         # The cascaded ablation (table c, row 2) has a separate future predictor: a predictor
         # with a future stream and no action tokens, whose predicted latents feed the action
@@ -365,10 +368,15 @@ class WAJEPA(nn.Module):
                 z_ctx, t, future_cond=z_cond, z_t=z_t, y_t=y_t, history_actions=history_actions, ego_state=ego_state
             )
             l_act = action_loss(out.action, actions)
-            l_future = future_loss(out.future, targets) if targets is not None else z_ctx.new_zeros(())
+            if targets is not None:
+                l_future = future_loss(out.future, targets)
+            else:
+                # Joint design without future supervision: the future output is unused; a zero
+                # multiple keeps every parameter in the graph so DDP's reducer stays happy.
+                l_future = 0.0 * out.future.float().sum()
             if targets is not None:
                 self._last_prediction = (out.future.detach(), targets, t)
-        loss = stage2_loss(l_future, l_act, self.cfg.lambda_future if targets is not None else 0.0, self.cfg.lambda_act)
+        loss = stage2_loss(l_future, l_act, self.cfg.lambda_future if targets is not None else 1.0, self.cfg.lambda_act)
         logs.update({"loss_future": l_future.detach(), "loss_action": l_act.detach()})
         return loss, logs
 

@@ -34,7 +34,7 @@ config:
   # Initialisation: a Stage-1 checkpoint (paper default) or, without one, V-JEPA 2 weights.
   stage1_checkpoint: null
   encoder_checkpoint: null      # e.g. /path/to/vitl.pt (Meta) or a facebook/vjepa2-vitl-fpc64-256 folder
-  encoder_checkpoint_key: target_encoder
+  encoder_checkpoint_key: encoder
   # Trajectory normalisation: replace with `wajepa action-stats --logs $OPENSCENE_DATA_ROOT/navsim_logs/trainval`.
   action_mean: [0.0, 0.0, 0.0]
   action_std: [10.0, 2.0, 0.2]

@@ -16,5 +16,4 @@ config:
   warmup_steps: 20
   total_steps: 2000
   ema_momentum: 0.99
-  encoder_checkpoint_key: encoder
   autocast_dtype: null

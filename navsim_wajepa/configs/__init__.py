@@ -1,0 +1,1 @@
+"""Hydra configs of the Stage-1 pre-training entry point (`wajepa pretrain`)."""

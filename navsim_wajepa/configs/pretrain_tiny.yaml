@@ -1,0 +1,34 @@
+# CPU-sized Stage 1 for the synthetic world (`wajepa make-world`): tiny ViT, 64x128 images.
+defaults:
+  - pretrain
+  - _self_
+
+output_dir: ./runs/pretrain_tiny
+data:
+  split: mini
+  image_size: [64, 128]
+  val_fraction: 0.25
+  batch_size: 4
+  num_workers: 0
+model:
+  encoder_arch: vit_tiny
+  activation_checkpointing: false
+  predictor_width: 64
+  predictor_depth: 2
+  predictor_heads: 4
+  ema_momentum_start: 0.99
+  ema_momentum_end: 0.99
+init:
+optim:
+  lr_encoder: 1.0e-4
+  lr_scene_projector: 3.0e-4
+  lr_predictor: 3.0e-4
+  warmup_steps: 20
+  total_steps: 300
+trainer:
+  accelerator: cpu
+  devices: 1
+  precision: 32-true
+  max_steps: 300
+  log_every_n_steps: 10
+  enable_progress_bar: true

@@ -1,0 +1,228 @@
+"""Stage-1 pre-training: hybrid future-masked latent flow matching on multi-view clips.
+
+``wajepa pretrain data.root=$OPENSCENE_DATA_ROOT data.split=trainval [hydra overrides]`` (and
+``scripts/pretrain_stage1.py`` for clusters) composes ``navsim_wajepa/configs/pretrain.yaml``
+and trains with Lightning: DDP or DeepSpeed ZeRO-2 come from ``trainer.strategy``
+(``ddp``, ``deepspeed_stage_2``), bf16 from ``trainer.precision=bf16-mixed``; there is no
+home-made distribution code.
+
+Exact resume: every random draw of a training step (masks, flow times, noise) comes from a
+generator seeded by (seed, global step, rank), and the sampler shuffles by (seed, epoch), so a
+run resumed from a checkpoint reproduces the losses of the uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+from typing import Any, Dict, List, Optional
+
+import numpy as np
+import pytorch_lightning as pl
+import torch
+from omegaconf import DictConfig, OmegaConf
+from torch.utils.data import DataLoader, Sampler
+
+from ..agent.callbacks import EMATargetCallback
+from ..model.checkpoint import load_vjepa2_encoder
+from ..model.masking import MaskingConfig
+from ..model.wajepa import WAJEPA, WAJEPAConfig
+from .optim import build_optimizer
+
+logger = logging.getLogger(__name__)
+
+
+def stage1_model_config(model_cfg: Dict[str, Any], data_cfg: Dict[str, Any]) -> WAJEPAConfig:
+    model_cfg = dict(model_cfg)
+    masking = MaskingConfig(**dict(model_cfg.pop("masking", {}) or {}))
+    return WAJEPAConfig(
+        stage=1, masking=masking, num_cameras=len(data_cfg["cameras"]), history_frames=data_cfg["history_frames"],
+        future_frames=data_cfg["future_frames"], image_size=tuple(data_cfg["image_size"]), **model_cfg,
+    )
+
+
+class Stage1Module(pl.LightningModule):
+    """Lightning module of Stage 1. ``batch["clips"]`` is uint8 ``[B, C, H+K, 3, h, w]``."""
+
+    def __init__(self, model_cfg: WAJEPAConfig, optim: Dict[str, Any], seed: int = 0,
+                 encoder_checkpoint: Optional[str] = None, encoder_checkpoint_key: str = "encoder",
+                 temporal_topk: float = 64):
+        super().__init__()
+        self.model_cfg = model_cfg
+        self.optim = dict(optim)
+        self.seed = int(seed)
+        self.temporal_topk = temporal_topk
+        self.model = WAJEPA(model_cfg, build_target_encoder=True)
+        if encoder_checkpoint:
+            load_vjepa2_encoder(encoder_checkpoint, self.model.encoder.backbone, key=encoder_checkpoint_key)
+            self.model.target_encoder.load_state_dict(self.model.encoder.backbone.state_dict())
+        self.losses: List[float] = []  # training losses in step order (for tests and the demo)
+
+    def _generator(self, offset: int = 0) -> torch.Generator:
+        g = torch.Generator(device=self.device)
+        g.manual_seed(((self.seed * 1_000_003 + self.global_step) * 64 + self.global_rank) * 2 + offset)
+        return g
+
+    def _split(self, batch: Dict[str, torch.Tensor]):
+        clips = batch["clips"]
+        h = self.model_cfg.history_frames
+        return clips[:, :, :h], clips[:, :, h:]
+
+    def training_step(self, batch: Dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
+        history, future = self._split(batch)
+        loss, logs = self.model.stage1_loss(history, future, generator=self._generator())
+        self.log("train/loss", loss, on_step=True, on_epoch=True, prog_bar=True, sync_dist=True)
+        for name, value in logs.items():
+            self.log(f"train/{name}", value, on_step=True, on_epoch=False)
+        self.losses.append(float(loss.detach()))
+        return loss
+
+    def validation_step(self, batch: Dict[str, torch.Tensor], batch_idx: int) -> None:
+        from ..eval.temporal import temporal_metrics
+
+        history, future = self._split(batch)
+        g = torch.Generator(device=self.device)
+        g.manual_seed(self.seed * 7919 + batch_idx)
+        loss, _ = self.model.stage1_loss(history, future, generator=g)
+        self.log("val/loss", loss, on_epoch=True, prog_bar=True, sync_dist=True)
+        # The appendix's temporal metrics on the one-step Full-mask prediction.
+        pred, target = self.model.predict_future_one_step(history, future, generator=g)
+        metrics = temporal_metrics(self._grid(pred), self._grid(target), top_k=self.temporal_topk)
+        self.log("val/delta_dir", metrics["delta_dir"], on_epoch=True, sync_dist=True)
+        self.log("val/r_delta", metrics["r_delta"], on_epoch=True, sync_dist=True)
+
+    def _grid(self, tokens: torch.Tensor) -> torch.Tensor:
+        b = tokens.shape[0]
+        t, h, w = self.model.future_grid
+        return tokens.float().reshape(b, self.model_cfg.num_cameras, t, h, w, -1)
+
+    def configure_optimizers(self):
+        o = self.optim
+        return build_optimizer(self.model, o["lr_encoder"], o["lr_scene_projector"], o["lr_predictor"],
+                               o["weight_decay"], o["warmup_steps"], o["total_steps"], o["min_lr_ratio"])
+
+
+class EpochShuffleSampler(Sampler):
+    """Shuffles by (seed, epoch) so the data order survives a resume; Lightning calls
+    ``set_epoch``. Under DDP Lightning substitutes its DistributedSampler (also seeded)."""
+
+    def __init__(self, length: int, seed: int = 0, shuffle: bool = True):
+        self.length, self.seed, self.shuffle, self.epoch = length, seed, shuffle, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __iter__(self):
+        if not self.shuffle:
+            return iter(range(self.length))
+        return iter(np.random.default_rng((self.seed, self.epoch)).permutation(self.length).tolist())
+
+    def __len__(self) -> int:
+        return self.length
+
+
+class ClipDataModule(pl.LightningDataModule):
+    """Multi-camera clips (H history + K future frames at 2 Hz) over every OpenScene log of a
+    split, split into train / val by log name."""
+
+    def __init__(self, root: str, split: str, cameras: List[str], history_frames: int, future_frames: int,
+                 image_size: List[int], frame_interval: int = 1, val_fraction: float = 0.02,
+                 batch_size: int = 4, num_workers: int = 4, seed: int = 0, max_logs: Optional[int] = None):
+        super().__init__()
+        self.kw = dict(root=root, split=split, cameras=list(cameras), history_frames=history_frames,
+                       future_frames=future_frames, image_size=tuple(image_size), frame_interval=frame_interval)
+        self.val_fraction, self.batch_size, self.num_workers = val_fraction, batch_size, num_workers
+        self.seed, self.max_logs = seed, max_logs
+        self.train_set = self.val_set = None
+
+    def setup(self, stage: Optional[str] = None) -> None:
+        from ..data.openscene import clip_dataset
+
+        if self.train_set is not None:
+            return
+        self.train_set, self.val_set = clip_dataset(
+            **self.kw, val_fraction=self.val_fraction, max_logs=self.max_logs
+        )
+
+    def _loader(self, dataset, shuffle: bool) -> DataLoader:
+        return DataLoader(
+            dataset, batch_size=self.batch_size, sampler=EpochShuffleSampler(len(dataset), self.seed, shuffle),
+            num_workers=self.num_workers, pin_memory=torch.cuda.is_available(), drop_last=shuffle,
+            persistent_workers=self.num_workers > 0,
+        )
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader(self.train_set, True)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader(self.val_set, False)
+
+
+def compose_config(overrides: List[str], config_name: str = "pretrain") -> DictConfig:
+    from hydra import compose, initialize_config_module
+
+    with initialize_config_module("navsim_wajepa.configs", version_base=None):
+        return compose(config_name, overrides=overrides)
+
+
+def run_pretrain(cfg: DictConfig) -> Dict[str, Any]:
+    """Train Stage 1 from a composed config; returns the checkpoint path and the losses."""
+    pl.seed_everything(int(cfg.seed), workers=True)
+    data_cfg = OmegaConf.to_container(cfg.data, resolve=True)
+    model_cfg = stage1_model_config(OmegaConf.to_container(cfg.model, resolve=True), data_cfg)
+    module = Stage1Module(model_cfg, OmegaConf.to_container(cfg.optim, resolve=True), seed=int(cfg.seed),
+                          encoder_checkpoint=cfg.init.encoder_checkpoint,
+                          encoder_checkpoint_key=cfg.init.encoder_checkpoint_key)
+    datamodule = ClipDataModule(**data_cfg, seed=int(cfg.seed))
+    out_dir = Path(cfg.output_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    checkpoint_cb = pl.callbacks.ModelCheckpoint(dirpath=out_dir / "checkpoints", save_last=True,
+                                                 every_n_epochs=1, save_top_k=-1)
+    ema_cb = EMATargetCallback(model_cfg.ema_momentum_start, model_cfg.ema_momentum_end)
+    trainer_kwargs = OmegaConf.to_container(cfg.trainer, resolve=True)
+    trainer = pl.Trainer(
+        **trainer_kwargs, default_root_dir=str(out_dir), callbacks=[checkpoint_cb, ema_cb],
+        logger=_logger(out_dir), deterministic=False,
+    )
+    OmegaConf.save(cfg, out_dir / "config.yaml")
+    trainer.fit(module, datamodule=datamodule, ckpt_path=cfg.resume)
+    last = checkpoint_cb.last_model_path or checkpoint_cb.best_model_path
+    return {"checkpoint": last, "losses": module.losses, "output_dir": str(out_dir),
+            "val": {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}}
+
+
+def _logger(out_dir: Path):
+    try:
+        return pl.loggers.TensorBoardLogger(str(out_dir), name="tensorboard")
+    except ModuleNotFoundError:  # tensorboard not installed: CSV scalars instead
+        return pl.loggers.CSVLogger(str(out_dir), name="csv")
+
+
+def pretrain_cli(argv: Optional[List[str]] = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="wajepa pretrain",
+        description="Stage-1 hybrid future-masked pre-training. Arguments are hydra overrides of "
+                    "navsim_wajepa/configs/pretrain.yaml, e.g. data.root=$OPENSCENE_DATA_ROOT data.split=trainval "
+                    "trainer.devices=8 trainer.strategy=deepspeed_stage_2.",
+    )
+    parser.add_argument("--config-name", default="pretrain", help="pretrain (paper) or pretrain_tiny (CPU smoke run)")
+    parser.add_argument("--print-config", action="store_true", help="print the composed config and exit")
+    parser.add_argument("overrides", nargs="*")
+    args = parser.parse_args(argv)
+    cfg = compose_config(args.overrides, args.config_name)
+    if args.print_config:
+        print(OmegaConf.to_yaml(cfg))
+        return 0
+    result = run_pretrain(cfg)
+    print(f"Stage-1 checkpoint: {result['checkpoint']}")
+    print(f"logs: {result['output_dir']}")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(pretrain_cli())
+
+
+__all__ = ["Stage1Module", "ClipDataModule", "EpochShuffleSampler", "run_pretrain", "compose_config", "pretrain_cli",
+           "stage1_model_config"]
