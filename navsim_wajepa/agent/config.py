@@ -54,7 +54,7 @@ class WAJEPAAgentConfig:
     # -- camera cache format of the feature/target builders: uint8 | jpeg
     camera_cache: str = "uint8"
     jpeg_quality: int = 90
-    jpeg_max_bytes: int = 65536  # per 256x512 image; an image that does not fit is an error
+    jpeg_max_bytes: Optional[int] = None  # bytes per image (default H*W); an image that does not fit is an error
 
     # -- optimisation (paper: AdamW, lr encoder 1e-5, projector 1e-4, predictor 1.5e-4, wd 0.04)
     lr_encoder: float = 1e-5

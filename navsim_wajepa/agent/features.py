@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..data.cameras import encode_jpeg_payload, stack_views
+from ..data.cameras import encode_jpeg_payload, stack_camera_frames
 from ..devkit import AbstractFeatureBuilder, AgentInput
 from .config import WAJEPAAgentConfig
 
@@ -71,16 +71,16 @@ class WAJEPAFeatureBuilder(AbstractFeatureBuilder):
         frames = agent_input.cameras[-cfg.history_frames:]
         if len(frames) < cfg.history_frames:
             raise ValueError(f"agent input has {len(frames)} camera frames, the agent needs {cfg.history_frames}")
-        clips = stack_views(frames, cfg.cameras, cfg.image_size)  # uint8 [C, T, 3, H, W]
+        clips = stack_camera_frames(frames, cfg.cameras, cfg.image_size)  # uint8 [C, T, 3, H, W]
         features: Dict[str, Tensor] = camera_features("cameras", clips, cfg)
         features["ego_state"] = torch.from_numpy(ego_state_vector(agent_input.ego_statuses[-1]))
         features["history_actions"] = torch.from_numpy(history_poses(agent_input, cfg.history_frames))
         return features
 
 
-def camera_features(key: str, clips: np.ndarray, cfg: WAJEPAAgentConfig) -> Dict[str, Tensor]:
+def camera_features(key: str, clips: Tensor, cfg: WAJEPAAgentConfig) -> Dict[str, Tensor]:
     """Store camera clips as uint8 tensors, or as fixed-size JPEG payloads (``camera_cache``)."""
-    clips_t = torch.from_numpy(np.ascontiguousarray(clips))
+    clips_t = clips.contiguous()
     if cfg.camera_cache == "uint8":
         return {key: clips_t}
     payload, lengths = encode_jpeg_payload(clips_t, quality=cfg.jpeg_quality, max_bytes=cfg.jpeg_max_bytes)

@@ -71,17 +71,16 @@ def compute_action_stats(trajectories: Iterable[np.ndarray]) -> dict:
 
 
 def _trajectories_from_logs(log_dir: Path, num_poses: int, num_history: int, frame_interval: int) -> List[np.ndarray]:
-    from ..data.openscene import load_log, future_trajectory_from_frames
+    from ..data.openscene import list_log_files, load_log
+    from ..devkit import convert_absolute_to_relative_se2_array, global_pose_from_frame_dict
 
     out = []
-    logs = sorted(log_dir.glob("*.pkl"))
-    if not logs:
-        raise FileNotFoundError(f"no OpenScene logs (*.pkl) in {log_dir}")
-    for path in logs:
-        frames = load_log(path)
-        for start in range(0, len(frames) - num_history - num_poses + 1, frame_interval):
-            window = frames[start:start + num_history + num_poses]
-            out.append(future_trajectory_from_frames(window, num_history, num_poses))
+    for path in list_log_files(log_dir):
+        poses = np.stack([global_pose_from_frame_dict(f) for f in load_log(path)])
+        for start in range(0, len(poses) - num_history - num_poses + 1, frame_interval):
+            current = poses[start + num_history - 1]
+            future = poses[start + num_history:start + num_history + num_poses]
+            out.append(convert_absolute_to_relative_se2_array(current, future))
     return out
 
 

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..data.cameras import stack_views
+from ..data.cameras import stack_camera_frames
 from ..devkit import AbstractTargetBuilder, Scene
 from .config import WAJEPAAgentConfig
 from .features import camera_features
@@ -55,6 +55,6 @@ class WAJEPATargetBuilder(AbstractTargetBuilder):
                     f"scene {scene.scene_metadata.initial_token} has {len(future_frames)} future frames, the "
                     f"latent targets need {cfg.future_frames} (scene_filter.num_future_frames >= {cfg.future_frames})"
                 )
-            clips = stack_views([f.cameras for f in future_frames], cfg.cameras, cfg.image_size)
+            clips = stack_camera_frames([f.cameras for f in future_frames], cfg.cameras, cfg.image_size)
             targets.update(camera_features("future_cameras", clips, cfg))
         return targets

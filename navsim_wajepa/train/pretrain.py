@@ -16,15 +16,16 @@ from __future__ import annotations
 import argparse
 import logging
 from pathlib import Path
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 import pytorch_lightning as pl
 import torch
 from omegaconf import DictConfig, OmegaConf
-from torch.utils.data import DataLoader, Sampler
+from torch.utils.data import DataLoader, Sampler, Subset
 
 from ..agent.callbacks import EMATargetCallback
+from ..data.openscene import ClipDataset, ClipIndex
 from ..model.checkpoint import load_vjepa2_encoder
 from ..model.masking import MaskingConfig
 from ..model.wajepa import WAJEPA, WAJEPAConfig
@@ -64,8 +65,8 @@ class Stage1Module(pl.LightningModule):
         g.manual_seed(((self.seed * 1_000_003 + self.global_step) * 64 + self.global_rank) * 2 + offset)
         return g
 
-    def _split(self, batch: Dict[str, torch.Tensor]):
-        clips = batch["clips"]
+    def _split(self, batch):
+        clips = batch["clips"] if isinstance(batch, dict) else batch
         h = self.model_cfg.history_frames
         return clips[:, :, :h], clips[:, :, h:]
 
@@ -137,13 +138,9 @@ class ClipDataModule(pl.LightningDataModule):
         self.train_set = self.val_set = None
 
     def setup(self, stage: Optional[str] = None) -> None:
-        from ..data.openscene import clip_dataset
-
-        if self.train_set is not None:
-            return
-        self.train_set, self.val_set = clip_dataset(
-            **self.kw, val_fraction=self.val_fraction, max_logs=self.max_logs
-        )
+        if self.train_set is None:
+            self.train_set, self.val_set = clip_datasets(**self.kw, val_fraction=self.val_fraction,
+                                                         max_logs=self.max_logs)
 
     def _loader(self, dataset, shuffle: bool) -> DataLoader:
         return DataLoader(
@@ -156,7 +153,33 @@ class ClipDataModule(pl.LightningDataModule):
         return self._loader(self.train_set, True)
 
     def val_dataloader(self) -> DataLoader:
+        if len(self.val_set) == 0:
+            return []
         return self._loader(self.val_set, False)
+
+
+def clip_datasets(root: str, split: str, cameras: List[str], history_frames: int, future_frames: int,
+                  image_size, frame_interval: int = 1, val_fraction: float = 0.02,
+                  max_logs: Optional[int] = None) -> Tuple[Subset, Subset]:
+    """Train / val clip datasets over the logs of ``root/navsim_logs/<split>``, split by log
+    name (the last ``val_fraction`` of the sorted log names, at least one, is validation)."""
+    index = ClipIndex.from_data_root(root, split, num_history_frames=history_frames,
+                                     num_future_frames=future_frames, camera_names=cameras,
+                                     window_stride=frame_interval)
+    logs = sorted(index.windows_per_log)
+    if max_logs is not None:
+        logs = logs[:max_logs]
+    if not logs or len(index) == 0:
+        raise ValueError(f"no valid {history_frames}+{future_frames}-frame clips in {root}/navsim_logs/{split}")
+    num_val = min(len(logs) - 1, max(1, int(round(val_fraction * len(logs))))) if val_fraction > 0 else 0
+    val_logs = set(logs[len(logs) - num_val:])
+    train_logs = set(logs) - val_logs
+    dataset = ClipDataset(index, image_size)
+    train = [i for i, w in enumerate(index.windows) if w.log_name in train_logs]
+    val = [i for i, w in enumerate(index.windows) if w.log_name in val_logs]
+    logger.info("Stage-1 clips: %d train windows (%d logs), %d val windows (%d logs); skipped %s",
+                len(train), len(train_logs), len(val), len(val_logs), index.skipped)
+    return Subset(dataset, train), Subset(dataset, val)
 
 
 def compose_config(overrides: List[str], config_name: str = "pretrain") -> DictConfig:

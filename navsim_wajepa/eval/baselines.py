@@ -1,0 +1,60 @@
+"""Reference planners of the demo's results table, written to NAVSIM's definitions.
+
+- constant velocity: NAVSIM's ``ConstantVelocityAgent`` keeps the current speed straight
+  ahead, ``pose_i = ((i + 1) dt |v|, 0, 0)``;
+- ego-status MLP: NAVSIM's ``EgoStatusMLPAgent``, an MLP from the ego status (velocity,
+  acceleration, driving command) to the 8 poses, trained with an L1 loss.
+"""
+
+from __future__ import annotations
+
+from typing import Dict, List, Optional
+
+import torch
+from torch import Tensor, nn
+
+
+def constant_velocity_trajectory(ego_state: Tensor, num_poses: int = 8, interval: float = 0.5) -> Tensor:
+    """``[B, 8]`` ego states (velocity first) -> ``[B, num_poses, 3]`` poses."""
+    speed = ego_state[..., :2].float().norm(dim=-1, keepdim=True)  # [B, 1]
+    steps = torch.arange(1, num_poses + 1, dtype=torch.float32, device=ego_state.device) * interval
+    poses = torch.zeros(*ego_state.shape[:-1], num_poses, 3, device=ego_state.device)
+    poses[..., 0] = speed * steps
+    return poses
+
+
+class EgoStatusMLP(nn.Module):
+    """NAVSIM's ego-status MLP baseline: 8 -> hidden -> hidden -> hidden -> 8 x 3."""
+
+    def __init__(self, hidden: int = 512, num_poses: int = 8, state_dim: int = 8):
+        super().__init__()
+        self.num_poses = num_poses
+        self.net = nn.Sequential(
+            nn.Linear(state_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+            nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, num_poses * 3),
+        )
+
+    def forward(self, ego_state: Tensor) -> Tensor:
+        return self.net(ego_state.float()).view(-1, self.num_poses, 3)
+
+
+def train_ego_mlp(ego_states: Tensor, trajectories: Tensor, steps: int = 500, lr: float = 1e-3,
+                  hidden: int = 256, seed: int = 0, batch_size: int = 64) -> EgoStatusMLP:
+    """Fit the ego-status MLP with an L1 loss (as NAVSIM's baseline)."""
+    g = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+    model = EgoStatusMLP(hidden=hidden)
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    n = ego_states.shape[0]
+    for _ in range(steps):
+        idx = torch.randint(0, n, (min(batch_size, n),), generator=g)
+        loss = (model(ego_states[idx]) - trajectories[idx].float()).abs().mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return model.eval()
+
+
+def stack_batches(batches: List[Dict[str, Tensor]], key: str, device: Optional[torch.device] = None) -> Tensor:
+    out = torch.cat([b[key] for b in batches])
+    return out.to(device) if device is not None else out

@@ -1,0 +1,115 @@
+"""PNG plots of the demo: BEV trajectories, the target-referenced PCA of future latents (as
+in the paper's flow-vs-regression figure), and loss curves. Files are written atomically."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Dict, Optional, Sequence
+
+import numpy as np
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".png")
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=110, bbox_inches="tight")
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        _pyplot().close(fig)
+    return path
+
+
+def plot_bev_trajectories(path: Path, ground_truth: np.ndarray, predictions: np.ndarray,
+                          baselines: Optional[Dict[str, np.ndarray]] = None, polygons: Optional[Sequence] = None,
+                          titles: Optional[Sequence[str]] = None, max_scenes: int = 6) -> Path:
+    """Bird's-eye view of several scenes: ground truth ``[N, T, 3]``, WA-JEPA seeds
+    ``[N, S, T, 3]``, baselines ``{name: [N, T, 3]}``, and optionally each scene's drivable
+    area (a shapely polygon in the current ego frame). x forward is drawn up, y left to the left."""
+    plt = _pyplot()
+    n = min(max_scenes, ground_truth.shape[0])
+    cols = min(3, n)
+    rows = int(np.ceil(n / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 4.4 * rows), squeeze=False)
+    for i in range(rows * cols):
+        ax = axes[i // cols][i % cols]
+        if i >= n:
+            ax.axis("off")
+            continue
+        if polygons is not None and polygons[i] is not None:
+            geoms = getattr(polygons[i], "geoms", [polygons[i]])
+            for g in geoms:
+                x, y = g.exterior.xy
+                ax.fill(-np.asarray(y), np.asarray(x), color="0.9", zorder=0)
+        for s in range(predictions.shape[1]):
+            ax.plot(-predictions[i, s, :, 1], predictions[i, s, :, 0], color="tab:blue", alpha=0.35, lw=1,
+                    label="WA-JEPA seeds" if s == 0 else None)
+        for (name, traj), color in zip((baselines or {}).items(), ("tab:orange", "tab:green", "tab:purple")):
+            ax.plot(-traj[i, :, 1], traj[i, :, 0], "--", color=color, lw=1.5, label=name)
+        ax.plot(-ground_truth[i, :, 1], ground_truth[i, :, 0], "k.-", lw=2, label="ground truth")
+        ax.plot([0], [0], "r^", ms=8)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_title(titles[i] if titles else f"scene {i}", fontsize=9)
+        ax.set_xlabel("-y [m] (left is left)")
+        ax.set_ylabel("x [m] (forward)")
+        if i == 0:
+            ax.legend(fontsize=7, loc="lower right")
+    fig.suptitle("Held-out synthetic scenes: predicted vs ground-truth trajectories (4 s)")
+    return _save(fig, path)
+
+
+def plot_pca_maps(path: Path, panels: Dict[str, Dict[str, np.ndarray]]) -> Path:
+    """Target-referenced PCA maps: ``panels[method] = {"target": [T', H', W', 3], "pred": ...}``
+    in [0, 1] RGB (one camera, one scene); each column is one future tubelet (two frames)."""
+    plt = _pyplot()
+    methods = list(panels)
+    steps = next(iter(panels.values()))["target"].shape[0]
+    fig, axes = plt.subplots(2 * len(methods), steps, figsize=(2.6 * steps, 1.6 * 2 * len(methods)), squeeze=False)
+    for m, method in enumerate(methods):
+        for r, kind in enumerate(("target", "pred")):
+            row = 2 * m + r
+            for t in range(steps):
+                ax = axes[row][t]
+                ax.imshow(np.clip(panels[method][kind][t], 0, 1), interpolation="nearest")
+                ax.set_xticks([])
+                ax.set_yticks([])
+                if t == 0:
+                    ax.set_ylabel(f"{method}\n{'EMA target' if kind == 'target' else 'prediction'}", fontsize=8)
+                if row == 0:
+                    ax.set_title(f"future frames {2 * t + 1}-{2 * t + 2}", fontsize=8)
+    fig.suptitle("Target-referenced PCA of future latents (a PCA basis fitted per method on its targets)")
+    return _save(fig, path)
+
+
+def plot_loss_curves(path: Path, curves: Dict[str, Sequence[float]]) -> Path:
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for name, values in curves.items():
+        values = np.asarray(values, dtype=np.float64)
+        if values.size == 0:
+            continue
+        ax.plot(np.arange(1, values.size + 1), values, alpha=0.3)
+        window = max(1, values.size // 20)
+        smooth = np.convolve(values, np.ones(window) / window, mode="valid")
+        ax.plot(np.arange(window, values.size + 1), smooth, label=name)
+    ax.set_xlabel("optimiser step")
+    ax.set_ylabel("loss")
+    ax.set_yscale("log")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
