@@ -133,7 +133,7 @@ class WAJEPAAgent(AbstractAgent):
         predictions: Dict[str, Tensor] = {"context": z_ctx}
         if not self.training:
             actions = self.model.sample_actions(
-                z_ctx, features["history_actions"].float(), features["ego_state"].float(), [self._config.seed]
+                z_ctx, self._real(features["history_actions"]), self._real(features["ego_state"]), [self._config.seed]
             )["actions"]
             predictions["trajectory"] = self.normalizer.denormalize(actions[:, 0].float())
         return predictions
@@ -142,8 +142,8 @@ class WAJEPAAgent(AbstractAgent):
                      predictions: Dict[str, Tensor]) -> Tensor:
         future = self._cameras(targets, "future_cameras") if self.model.cfg.needs_targets else None
         loss, logs = self.model.stage2_loss(
-            predictions["context"], future, targets["trajectory_normalized"].float(),
-            features["history_actions"].float(), features["ego_state"].float(),
+            predictions["context"], future, self._real(targets["trajectory_normalized"]),
+            self._real(features["history_actions"]), self._real(features["ego_state"]),
         )
         self.last_logs = logs
         return loss
@@ -178,13 +178,17 @@ class WAJEPAAgent(AbstractAgent):
         with self._autocast():
             z_ctx = self.model.encode_context(self._cameras(features, "cameras"))
             actions = self.model.sample_actions(
-                z_ctx, features["history_actions"].float(), features["ego_state"].float(), seeds
+                z_ctx, self._real(features["history_actions"]), self._real(features["ego_state"]), seeds
             )["actions"]
         return self.normalizer.denormalize(actions.float())
 
     @property
     def device(self) -> torch.device:
         return next(self.model.parameters()).device
+
+    def _real(self, x: Tensor) -> Tensor:
+        """Float inputs in the model's parameter dtype (float32 unless the agent was cast)."""
+        return x.to(device=self.device, dtype=self.model.param_dtype)
 
     @property
     def config(self) -> WAJEPAAgentConfig:

@@ -31,11 +31,13 @@ class ActionNormalizer:
     """Norm(y) = (y - mean) / std and Norm^-1(y_bar) = y_bar * std + mean, per step and channel."""
 
     def __init__(self, mean: ArrayLike, std: ArrayLike):
-        self.mean = torch.as_tensor(np.asarray(mean, dtype=np.float32))
-        self.std = torch.as_tensor(np.asarray(std, dtype=np.float32))
-        if self.mean.shape != self.std.shape or self.mean.shape[-1] != 3 or self.mean.dim() not in (1, 2):
+        # Explicit CPU: agents may be built under a meta-device context (shape checks).
+        self.mean = torch.as_tensor(np.asarray(mean, dtype=np.float32), device="cpu")
+        self.std = torch.as_tensor(np.asarray(std, dtype=np.float32), device="cpu")
+        shapes_ok = all(t.dim() in (1, 2) and t.shape[-1] == 3 for t in (self.mean, self.std))
+        if not shapes_ok or (self.mean.dim() == self.std.dim() == 2 and self.mean.shape != self.std.shape):
             raise ValueError(
-                f"action_mean / action_std must both have shape [3] or [K, 3], got {tuple(self.mean.shape)} "
+                f"action_mean / action_std must each have shape [3] or [K, 3], got {tuple(self.mean.shape)} "
                 f"and {tuple(self.std.shape)}"
             )
         if not torch.isfinite(self.mean).all() or not torch.isfinite(self.std).all() or (self.std <= 0).any():
@@ -43,8 +45,9 @@ class ActionNormalizer:
 
     def _stats(self, like: Tensor):
         mean, std = self.mean.to(like.device, like.dtype), self.std.to(like.device, like.dtype)
-        if mean.dim() == 2 and like.shape[-2] != mean.shape[0]:
-            raise ValueError(f"trajectory has {like.shape[-2]} steps, the normalisation statistics have {mean.shape[0]}")
+        for stat in (mean, std):
+            if stat.dim() == 2 and like.shape[-2] != stat.shape[0]:
+                raise ValueError(f"trajectory has {like.shape[-2]} steps, the normalisation statistics have {stat.shape[0]}")
         return mean, std
 
     def normalize(self, trajectory: Tensor) -> Tensor:

@@ -232,6 +232,11 @@ class WAJEPA(nn.Module):
         )
 
     @property
+    def param_dtype(self) -> torch.dtype:
+        """The floating dtype of the model's parameters."""
+        return next(self.parameters()).dtype
+
+    @property
     def num_future_tokens(self) -> int:
         return self.cfg.num_cameras * math.prod(self.future_grid)
 

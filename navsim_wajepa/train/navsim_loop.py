@@ -11,12 +11,13 @@ installed, train through NAVSIM's own ``run_training.py`` instead (README).
 
 from __future__ import annotations
 
+import functools
 import gzip
 import os
 import pickle
 import tempfile
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import pytorch_lightning as pl
 import torch
@@ -71,6 +72,15 @@ def load_feature_target_from_pickle(path: Path) -> Dict[str, Tensor]:
             return pickle.load(f)
     except Exception as exc:
         raise ValueError(f"corrupt cache file {path}: {exc}") from exc
+
+
+def scene_entries(logs) -> List[Tuple[str, str, Callable]]:
+    """``(log_name, token, get_scene)`` for every scene of an ``OpenSceneLogs`` reader."""
+    entries = []
+    for log_name, tokens in logs.get_tokens_list_per_log().items():
+        for token in tokens:
+            entries.append((log_name, token, functools.partial(logs.get_scene_from_token, token)))
+    return entries
 
 
 class SceneFeatureDataset(Dataset):
