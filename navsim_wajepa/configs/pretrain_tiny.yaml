@@ -18,7 +18,6 @@ model:
   predictor_heads: 4
   ema_momentum_start: 0.99
   ema_momentum_end: 0.99
-init:
 optim:
   lr_encoder: 1.0e-4
   lr_scene_projector: 3.0e-4
