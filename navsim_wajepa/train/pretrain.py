@@ -98,6 +98,21 @@ class Stage1Module(pl.LightningModule):
         t, h, w = self.model.future_grid
         return tokens.float().reshape(b, self.model_cfg.num_cameras, t, h, w, -1)
 
+    def on_save_checkpoint(self, checkpoint: Dict[str, Any]) -> None:
+        # The model config travels with the weights, so a checkpoint can be rebuilt alone.
+        checkpoint["wajepa_model_config"] = self.model_cfg.to_dict()
+
+    @staticmethod
+    def load_model(path: str) -> WAJEPA:
+        """The Stage-1 ``WAJEPA`` of a ``wajepa pretrain`` checkpoint, in eval mode."""
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        if "wajepa_model_config" not in ckpt:
+            raise ValueError(f"{path} is not a `wajepa pretrain` checkpoint (no 'wajepa_model_config')")
+        model = WAJEPA(WAJEPAConfig(**ckpt["wajepa_model_config"]), build_target_encoder=True)
+        state = {k[len("model."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("model.")}
+        model.load_state_dict(state, strict=True)
+        return model.eval()
+
     def configure_optimizers(self):
         o = self.optim
         return build_optimizer(self.model, o["lr_encoder"], o["lr_scene_projector"], o["lr_predictor"],
