@@ -61,6 +61,7 @@ __all__ = [
     "convert_absolute_to_relative_se2_array",
     "global_pose_from_frame_dict",
     "scene_from_scene_dict_list",
+    "SceneLoader",
 ]
 
 NAVSIM_INTERVAL_LENGTH: float = 0.5  # [s] NAVSIM frames are 2 Hz
@@ -163,6 +164,15 @@ if not _FORCE_STANDINS:
     except ImportError:
         # Neither devkit is on PyPI (and PyPI's unrelated "navsim" package fails these imports).
         HAVE_NAVSIM = False
+
+# NAVSIM's split loader, for scoring only; it has no stand-in (reading real splits needs NAVSIM's
+# metric-cache and map modules, which its import pulls in).
+SceneLoader: Any = None
+if HAVE_NAVSIM:
+    try:
+        from navsim.common.dataloader import SceneLoader  # noqa: F401, F811
+    except ImportError:
+        SceneLoader = None
 
 
 if not HAVE_NAVSIM:

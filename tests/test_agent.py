@@ -150,10 +150,15 @@ def test_compute_trajectory_returns_eight_poses_and_survives_save_initialize(log
     expected = trained.compute_trajectory(agent_input)
     assert isinstance(expected, Trajectory) and expected.poses.shape == (8, 3)
 
-    loaded = WAJEPAAgent(SAMPLING, cfg, checkpoint_path=str(ckpt))
+    # Scoring with the yaml's default normalisation statistics still uses the trained ones:
+    # they are buffers of the checkpoint.
+    scoring_cfg = tiny_agent_config(action_mean=[0.0, 0.0, 0.0], action_std=[10.0, 2.0, 0.2])
+    loaded = WAJEPAAgent(SAMPLING, scoring_cfg, checkpoint_path=str(ckpt))
     assert loaded.model.target_encoder is None  # inference does not build the EMA target
+    assert loaded.get_sensor_config().cam_f0 == [0, 1, 2, 3]  # no future frames at inference
     loaded.initialize()
     np.testing.assert_allclose(loaded.compute_trajectory(agent_input).poses, expected.poses, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(loaded.normalizer.mean, trained.normalizer.mean)
 
 
 def test_initialize_with_a_wrong_checkpoint_fails_and_names_the_keys(tmp_path):

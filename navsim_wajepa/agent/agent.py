@@ -80,6 +80,7 @@ class WAJEPAAgent(AbstractAgent):
         # Scoring passes a checkpoint: the EMA target encoder is a training-only module and is
         # not built then; initialize() drops exactly its keys.
         self.model = WAJEPA(config.model_config(), build_target_encoder=checkpoint_path is None)
+        # Persistent buffers: saved with the weights, restored (and compared) by initialize().
         self.normalizer = ActionNormalizer(config.action_mean, config.action_std)
         self.last_logs: Dict[str, Tensor] = {}
         if checkpoint_path is None:
@@ -94,7 +95,10 @@ class WAJEPAAgent(AbstractAgent):
         reads (absolute frame indices in the scene: NAVSIM's convention); no lidar."""
         cfg = self._config
         frames = list(range(cfg.history_frames))
-        if cfg.future_objective != "none":
+        # Future frames feed only the training targets; an agent built for scoring (with a
+        # checkpoint) must not make NAVSIM load them (synthetic stage-two scenes would).
+        training = self._checkpoint_path is None
+        if training and cfg.future_objective != "none":
             frames += list(range(cfg.history_frames, cfg.history_frames + cfg.future_frames))
         selected = {name: frames for name in cfg.cameras}
         all_cameras = ("cam_f0", "cam_l0", "cam_l1", "cam_l2", "cam_r0", "cam_r1", "cam_r2", "cam_b0")
@@ -118,8 +122,20 @@ class WAJEPAAgent(AbstractAgent):
         state = {k: v for k, v in state.items() if not k.startswith(TARGET_ENCODER_PREFIX)}
         own_target = [k for k in self.state_dict() if k.startswith(TARGET_ENCODER_PREFIX)]
         state.update({k: self.state_dict()[k] for k in own_target})
+        self._check_normalisation(state)
         strict_load(self, state, f"checkpoint {self._checkpoint_path}")
         self.eval()
+
+    def _check_normalisation(self, state: Dict[str, Tensor]) -> None:
+        """The checkpoint's trajectory statistics win (the model was trained with them); say so
+        when the config disagrees rather than scoring with the wrong Norm^-1 in silence."""
+        for name in ("mean", "std"):
+            saved, configured = state.get(f"normalizer.{name}"), getattr(self.normalizer, name)
+            if saved is not None and saved.shape == configured.shape and not torch.allclose(saved, configured):
+                logger.warning(
+                    "checkpoint %s was trained with action_%s=%s; the agent config says %s: using the checkpoint's",
+                    self._checkpoint_path, name, saved.tolist(), configured.tolist(),
+                )
 
     def get_feature_builders(self) -> List[WAJEPAFeatureBuilder]:
         return [WAJEPAFeatureBuilder(self._config)]
@@ -142,7 +158,9 @@ class WAJEPAAgent(AbstractAgent):
                      predictions: Dict[str, Tensor]) -> Tensor:
         future = self._cameras(targets, "future_cameras") if self.model.cfg.needs_targets else None
         loss, logs = self.model.stage2_loss(
-            predictions["context"], future, self._real(targets["trajectory_normalized"]),
+            # Normalise here with the agent's own (checkpointed) statistics rather than trusting a
+            # cached trajectory_normalized that another config may have written.
+            predictions["context"], future, self._real(self.normalizer.normalize(targets["trajectory"].float())),
             self._real(features["history_actions"]), self._real(features["ego_state"]),
         )
         self.last_logs = logs

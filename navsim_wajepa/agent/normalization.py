@@ -21,34 +21,40 @@ from typing import Iterable, List, Optional, Sequence, Union
 
 import numpy as np
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 ArrayLike = Union[Sequence[float], Sequence[Sequence[float]], np.ndarray, Tensor]
 MIN_STD = 1e-3
 
 
-class ActionNormalizer:
-    """Norm(y) = (y - mean) / std and Norm^-1(y_bar) = y_bar * std + mean, per step and channel."""
+class ActionNormalizer(nn.Module):
+    """Norm(y) = (y - mean) / std and Norm^-1(y_bar) = y_bar * std + mean, per step and channel.
 
-    def __init__(self, mean: ArrayLike, std: ArrayLike):
-        # Explicit CPU: agents may be built under a meta-device context (shape checks).
-        self.mean = torch.as_tensor(np.asarray(mean, dtype=np.float32), device="cpu")
-        self.std = torch.as_tensor(np.asarray(std, dtype=np.float32), device="cpu")
-        shapes_ok = all(t.dim() in (1, 2) and t.shape[-1] == 3 for t in (self.mean, self.std))
-        if not shapes_ok or (self.mean.dim() == self.std.dim() == 2 and self.mean.shape != self.std.shape):
+    The statistics are persistent buffers ``[K, 3]``: inside the agent they are saved in every
+    checkpoint, so a model is always scored with the statistics it was trained with."""
+
+    def __init__(self, mean: ArrayLike, std: ArrayLike, num_steps: int = 8):
+        super().__init__()
+        mean_np = np.asarray(mean.detach().cpu() if isinstance(mean, Tensor) else mean, dtype=np.float32)
+        std_np = np.asarray(std.detach().cpu() if isinstance(std, Tensor) else std, dtype=np.float32)
+        shapes_ok = all(a.ndim in (1, 2) and a.shape[-1] == 3 and (a.ndim == 1 or a.shape[0] == num_steps)
+                        for a in (mean_np, std_np))
+        if not shapes_ok:
             raise ValueError(
-                f"action_mean / action_std must each have shape [3] or [K, 3], got {tuple(self.mean.shape)} "
-                f"and {tuple(self.std.shape)}"
+                f"action_mean / action_std must each have shape [3] or [{num_steps}, 3], got {mean_np.shape} "
+                f"and {std_np.shape}"
             )
-        if not torch.isfinite(self.mean).all() or not torch.isfinite(self.std).all() or (self.std <= 0).any():
+        if not np.isfinite(mean_np).all() or not np.isfinite(std_np).all() or (std_np <= 0).any():
             raise ValueError("action_std must be finite and positive, and action_mean finite")
+        # Explicit CPU: agents may be built under a meta-device context (shape checks).
+        full = lambda a: torch.as_tensor(np.broadcast_to(a, (num_steps, 3)).copy(), device="cpu")  # noqa: E731
+        self.register_buffer("mean", full(mean_np))
+        self.register_buffer("std", full(std_np))
 
     def _stats(self, like: Tensor):
-        mean, std = self.mean.to(like.device, like.dtype), self.std.to(like.device, like.dtype)
-        for stat in (mean, std):
-            if stat.dim() == 2 and like.shape[-2] != stat.shape[0]:
-                raise ValueError(f"trajectory has {like.shape[-2]} steps, the normalisation statistics have {stat.shape[0]}")
-        return mean, std
+        if like.shape[-2] != self.mean.shape[0]:
+            raise ValueError(f"trajectory has {like.shape[-2]} steps, the normalisation statistics have {self.mean.shape[0]}")
+        return self.mean.to(like.device, like.dtype), self.std.to(like.device, like.dtype)
 
     def normalize(self, trajectory: Tensor) -> Tensor:
         """Eq. Norm(Y_{H+1:H+K}): metres/radians -> normalised action space."""

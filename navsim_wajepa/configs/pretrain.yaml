@@ -60,3 +60,5 @@ trainer:
   accumulate_grad_batches: 1
   check_val_every_n_epoch: 1
   num_sanity_val_steps: 0
+  enable_progress_bar: true
+  enable_model_summary: true

@@ -30,4 +30,3 @@ trainer:
   precision: 32-true
   max_steps: 300
   log_every_n_steps: 10
-  enable_progress_bar: true

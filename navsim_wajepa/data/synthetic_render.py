@@ -138,12 +138,17 @@ class GroundRaster:
 
     def __init__(self, x0: float, y0: float, resolution: float, levels: List[np.ndarray]):
         self.x0, self.y0, self.resolution, self.levels = float(x0), float(y0), float(resolution), levels
+        # each level as one uint32 per texel (RGB + pad): one gather per lookup instead of three
+        self.packed = []
+        for level in levels:
+            rgba = np.zeros(level.shape[:2] + (4,), dtype=np.uint8)
+            rgba[..., :3] = level
+            self.packed.append(rgba.reshape(-1).view(np.uint32))
 
     @staticmethod
     def build(
         bounds: Tuple[float, float, float, float],
-        polygons: Sequence[PaintPolygon],
-        lines: Sequence[PaintLine],
+        items: Sequence[object],
         rng: np.random.Generator,
         resolution: float = 0.1,
         max_pixels: int = 36_000_000,
@@ -162,23 +167,27 @@ class GroundRaster:
             px = (np.asarray(coords, dtype=np.float64) - (xmin, ymin)) / resolution
             return [tuple(p) for p in px]
 
-        for poly in polygons:
-            if len(poly.coords) >= 3:
-                draw.polygon(to_px(poly.coords), fill=int(poly.surface))
-        for line in lines:
-            for piece in _dash_pieces(np.asarray(line.coords, dtype=np.float64), line.dash_m):
+        for item in items:  # painted in order: later items cover earlier ones
+            if isinstance(item, PaintPolygon):
+                if len(item.coords) >= 3:
+                    draw.polygon(to_px(item.coords), fill=int(item.surface))
+                continue
+            for piece in _dash_pieces(np.asarray(item.coords, dtype=np.float64), item.dash_m):
                 if len(piece) >= 2:
-                    draw.line(to_px(piece), fill=int(line.surface), width=max(1, int(round(line.width_m / resolution))))
+                    draw.line(to_px(piece), fill=int(item.surface), width=max(1, int(round(item.width_m / resolution))))
         label_arr = np.asarray(labels, dtype=np.uint8)
 
         # low-frequency patches (resampled coarse noise) + per-pixel grain, per surface class
         coarse = rng.standard_normal((max(2, height // 24), max(2, width // 24))).astype(np.float32)
         patches = np.asarray(Image.fromarray(coarse, mode="F").resize((width, height), Image.BILINEAR))
         rgb = np.empty((height, width, 3), dtype=np.uint8)
-        chunk = 1024
+        chunk = 512
+        # per-texel grain from one random 512x512 tile (repeats every 51 m: invisible, much cheaper)
+        tile = rng.standard_normal((chunk, chunk), dtype=np.float32)
+        grain_rows = np.tile(tile, (1, width // chunk + 1))[:, :width]
         for r0 in range(0, height, chunk):
             lab = label_arr[r0:r0 + chunk]
-            grain = rng.standard_normal(lab.shape, dtype=np.float32)
+            grain = grain_rows[: len(lab)]
             shade = grain * _SURFACE_GRAIN[lab] + patches[r0:r0 + chunk] * _SURFACE_PATCH[lab]
             colour = _SURFACE_COLOUR[lab].astype(np.float32) + shade[..., None]
             rgb[r0:r0 + chunk] = np.clip(colour, 0, 255).astype(np.uint8)
@@ -294,6 +303,11 @@ def _clip_near(poly: np.ndarray, near: float) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 
 
+def _texels(packed: np.ndarray, flat_idx: np.ndarray) -> np.ndarray:
+    """RGB (M, 3) float32 of packed uint32 texels."""
+    return packed.take(flat_idx).view(np.uint8).reshape(-1, 4)[:, :3].astype(np.float32)
+
+
 @dataclass
 class _CameraCache:
     spec: CameraSpec
@@ -369,20 +383,32 @@ class WorldRenderer:
         spec = cache.spec
         flat = cache.background.copy()
         raster = self.raster
-        for lvl, level_img in enumerate(raster.levels):
+        for lvl, packed in enumerate(raster.packed):
             idx = cache.ground_idx[lvl]
             if len(idx) == 0:
                 continue
+            height, width = raster.levels[lvl].shape[:2]
             g = cache.ground_xy[lvl]
-            wx = x + g[:, 0] * cy - g[:, 1] * sy
-            wy = y + g[:, 0] * sy + g[:, 1] * cy
             scale = raster.resolution * (2**lvl)
-            col = np.floor((wx - raster.x0) / scale).astype(np.int64)
-            row = np.floor((wy - raster.y0) / scale).astype(np.int64)
-            inside = (col >= 0) & (row >= 0) & (col < level_img.shape[1]) & (row < level_img.shape[0])
+            fx = (x - raster.x0 + g[:, 0] * cy - g[:, 1] * sy) / scale
+            fy = (y - raster.y0 + g[:, 0] * sy + g[:, 1] * cy) / scale
             colour = np.empty((len(idx), 3), dtype=np.float32)
             colour[:] = _SURFACE_COLOUR[SURFACE_GRASS]
-            colour[inside] = level_img[row[inside], col[inside]]
+            if lvl == 0:
+                # magnified near field: bilinear between the 4 nearest texels
+                fx -= 0.5
+                fy -= 0.5
+                c0, r0 = np.floor(fx).astype(np.int64), np.floor(fy).astype(np.int64)
+                inside = (c0 >= 0) & (r0 >= 0) & (c0 + 1 < width) & (r0 + 1 < height)
+                flat_idx = r0[inside] * width + c0[inside]
+                tx, ty = (fx[inside] - c0[inside])[:, None], (fy[inside] - r0[inside])[:, None]
+                top = _texels(packed, flat_idx) * (1 - tx) + _texels(packed, flat_idx + 1) * tx
+                bottom = _texels(packed, flat_idx + width) * (1 - tx) + _texels(packed, flat_idx + width + 1) * tx
+                colour[inside] = top * (1 - ty) + bottom * ty
+            else:
+                col, row = fx.astype(np.int64), fy.astype(np.int64)
+                inside = (fx >= 0) & (fy >= 0) & (col < width) & (row < height)
+                colour[inside] = packed.take(row[inside] * width + col[inside]).view(np.uint8).reshape(-1, 4)[:, :3]
             f = cache.fog[lvl][:, None]
             flat[idx] = (colour * f + HAZE_COLOUR * (1.0 - f)).astype(np.uint8)
         return flat.reshape(spec.height, spec.width, 3)
@@ -391,41 +417,47 @@ class WorldRenderer:
     def _draw_boxes(img: np.ndarray, spec: CameraSpec, boxes: BoxSet, corners: np.ndarray, face_colours: np.ndarray) -> np.ndarray:
         if len(boxes.yaw) == 0:
             return img
-        rot, t = spec.cam_to_ego_rotation, spec.cam_to_ego_translation
-        cam_corners = (corners - t) @ rot  # (N, 8, 3): R^T (p - t) for each corner row
-        cam_centre = (boxes.centre - t) @ rot
-        ahead = cam_corners[..., 2].max(axis=1) > 0.1
-        if not ahead.any():
-            return img
-        k = spec.intrinsic
         near = 0.1
-        pil = None
-        order = np.argsort(-np.linalg.norm(cam_centre, axis=1))
+        rot, t = spec.cam_to_ego_rotation, spec.cam_to_ego_translation
+        cam = (corners - t) @ rot  # (N, 8, 3): R^T (p - t) for each corner
+        z = cam[..., 2]
+        k = spec.intrinsic
         width, height = spec.width, spec.height
-        for b in order:
-            if not ahead[b]:
-                continue
-            faces = cam_corners[b][_FACES]  # (5, 4, 3)
-            # back-face culling: the face normal points away from the camera (at the origin)
-            normal = np.cross(faces[:, 1] - faces[:, 0], faces[:, 2] - faces[:, 0])
-            visible = np.einsum("fi,fi->f", normal, faces[:, 0]) < 0
-            for f in np.nonzero(visible)[0]:
-                poly = faces[f]
-                if poly[:, 2].min() < near:
-                    poly = _clip_near(poly, near)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = k[0, 0] * cam[..., 0] / z + k[0, 2]
+            v = k[1, 1] * cam[..., 1] / z + k[1, 2]
+        in_front = z.min(axis=1) > near
+        off_image = in_front & ((u.max(1) < 0) | (u.min(1) >= width) | (v.max(1) < 0) | (v.min(1) >= height))
+        faces = cam[:, _FACES]  # (N, 5, 4, 3)
+        # back-face culling: keep faces whose outward normal points towards the camera (origin)
+        e1, e2 = faces[:, :, 1] - faces[:, :, 0], faces[:, :, 2] - faces[:, :, 0]
+        normal = np.stack([e1[..., 1] * e2[..., 2] - e1[..., 2] * e2[..., 1],
+                           e1[..., 2] * e2[..., 0] - e1[..., 0] * e2[..., 2],
+                           e1[..., 0] * e2[..., 1] - e1[..., 1] * e2[..., 0]], axis=-1)
+        visible = (normal * faces[:, :, 0]).sum(-1) < 0
+        keep = (z.max(axis=1) > near) & ~off_image & visible.any(axis=1)
+        if not keep.any():
+            return img
+        pil = Image.fromarray(img)
+        draw = ImageDraw.Draw(pil)
+        centre_dist = np.linalg.norm(cam.mean(axis=1), axis=1)
+        for b in np.nonzero(keep)[0][np.argsort(-centre_dist[keep])]:  # painter's algorithm: far to near
+            for f in np.nonzero(visible[b])[0]:
+                idx = _FACES[f]
+                if in_front[b]:
+                    fu, fv = u[b, idx], v[b, idx]
+                else:
+                    poly = _clip_near(faces[b, f], near)
                     if len(poly) < 3:
                         continue
-                u = k[0, 0] * poly[:, 0] / poly[:, 2] + k[0, 2]
-                v = k[1, 1] * poly[:, 1] / poly[:, 2] + k[1, 2]
-                if u.max() < 0 or v.max() < 0 or u.min() >= width or v.min() >= height:
+                    fu = k[0, 0] * poly[:, 0] / poly[:, 2] + k[0, 2]
+                    fv = k[1, 1] * poly[:, 1] / poly[:, 2] + k[1, 2]
+                if fu.max() < 0 or fv.max() < 0 or fu.min() >= width or fv.min() >= height:
                     continue
-                if pil is None:
-                    pil = Image.fromarray(img)
-                    draw = ImageDraw.Draw(pil)
-                u = np.clip(u, -4 * width, 5 * width)
-                v = np.clip(v, -4 * height, 5 * height)
-                draw.polygon(list(zip(u.tolist(), v.tolist())), fill=tuple(int(c) for c in face_colours[b, f]))
-        return img if pil is None else np.asarray(pil)
+                fu = np.clip(fu, -4 * width, 5 * width)
+                fv = np.clip(fv, -4 * height, 5 * height)
+                draw.polygon(list(zip(fu.tolist(), fv.tolist())), fill=tuple(int(c) for c in face_colours[b, f]))
+        return np.asarray(pil)
 
 
 # --------------------------------------------------------------------------------------------

@@ -1,0 +1,362 @@
+"""Multi-seed scoring plumbing (eval/multiseed.py) without the NAVSIM devkit.
+
+NAVSIM's own scoring is exercised end to end only where the devkit is installed (docs/scoring.md);
+here: the submission pickles, batching over seeds, resumability, overrides and the no-devkit error.
+"""
+
+from __future__ import annotations
+
+import json
+import pickle
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Dict, List, Sequence
+
+import numpy as np
+import pytest
+import torch
+
+from navsim_wajepa import devkit
+from navsim_wajepa.devkit import Trajectory, TrajectorySampling
+from navsim_wajepa.eval import multiseed
+from navsim_wajepa.eval.multiseed import (
+    SUBMISSION_FILE,
+    SUBMISSION_KEYS,
+    PrecomputedTrajectoryAgent,
+    SceneFeatureDataset,
+    ScoringError,
+    build_submission,
+    execute_plan,
+    find_seed_csv,
+    load_partial,
+    plan_seeds,
+    read_submission,
+    sample_seed_trajectories,
+    save_partial,
+    score_cli,
+    scoring_overrides,
+    seed_dir,
+    seed_submissions,
+    write_seed_metadata,
+    write_submission,
+    write_summary,
+)
+
+SAMPLING = TrajectorySampling(time_horizon=4, interval_length=0.5)
+
+
+class FakeInputLoader:
+    """Duck-typed stand-in for NAVSIM's SceneLoader: an 'agent input' per token."""
+
+    def __init__(self, tokens: Sequence[str], broken: Sequence[str] = ()):
+        self.inputs = {t: float(i + 1) for i, t in enumerate(tokens)}
+        self.broken = set(broken)
+
+    def get_agent_input_from_token(self, token: str) -> float:
+        if token in self.broken:
+            raise FileNotFoundError(f"missing camera image of {token}")
+        return self.inputs[token]
+
+
+class FakeBuilder:
+    def compute_features(self, agent_input: float) -> Dict[str, torch.Tensor]:
+        return {"x": torch.full((4,), agent_input), "ego_state": torch.arange(8.0) * agent_input}
+
+
+class FakeSeededAgent:
+    """Exposes sample_trajectories like WAJEPAAgent: a generator per (scene, seed) seeded by the
+    seed alone, so a seed's sample must not depend on the batch it is in; records call sizes."""
+
+    def __init__(self):
+        self._trajectory_sampling = SAMPLING
+        self.calls: List[tuple] = []
+
+    def get_feature_builders(self):
+        return [FakeBuilder()]
+
+    def sample_trajectories(self, features: Dict[str, torch.Tensor], seeds: Sequence[int]) -> torch.Tensor:
+        b = features["x"].shape[0]
+        self.calls.append((b, tuple(seeds)))
+        out = torch.empty(b, len(seeds), 8, 3)
+        for i in range(b):
+            for j, seed in enumerate(seeds):
+                generator = torch.Generator().manual_seed(int(seed))
+                noise = torch.randn(8, 3, generator=generator)
+                out[i, j] = noise + features["x"][i, 0] * torch.linspace(0.5, 4.0, 8)[:, None]
+        return out
+
+
+def _tokens(n: int) -> List[str]:
+    return [f"{i:016x}" for i in range(n)]
+
+
+def _poses(seed: int, scale: float = 1.0) -> np.ndarray:
+    return (np.random.default_rng(seed).normal(size=(8, 3)) * scale).astype(np.float32)
+
+
+# ------------------------------------------------------------------------------- submissions
+
+
+def test_per_seed_submission_pickles_have_navsim_submission_structure(tmp_path):
+    tokens = _tokens(5)
+    first, second = tokens[:3], ["a" * 17, "b" * 17]
+    agent = FakeSeededAgent()
+    dataset = SceneFeatureDataset(first + second, FakeInputLoader(first + second), agent.get_feature_builders())
+    poses, failures = sample_seed_trajectories(agent, dataset, [0, 3, 7], batch_size=2, progress=False)
+    assert failures == {}
+    submissions = seed_submissions(poses, [0, 3, 7], first, second, SAMPLING)
+    assert sorted(submissions) == [0, 3, 7]
+    for seed, submission in submissions.items():
+        path = seed_dir(tmp_path, seed) / SUBMISSION_FILE
+        write_submission(path, submission)
+        with open(path, "rb") as stream:
+            loaded = pickle.load(stream)
+        assert list(loaded) == list(SUBMISSION_KEYS)
+        for key, tokens_of_stage in (("first_stage_predictions", first), ("second_stage_predictions", second)):
+            assert isinstance(loaded[key], list) and len(loaded[key]) == 1
+            stage = loaded[key][0]
+            assert isinstance(stage, dict) and sorted(stage) == sorted(tokens_of_stage)
+            for trajectory in stage.values():
+                assert isinstance(trajectory, Trajectory)
+                assert trajectory.poses.shape == (8, 3) and trajectory.poses.dtype == np.float32
+                assert trajectory.trajectory_sampling == SAMPLING
+        assert read_submission(path)["team_name"] == "navsim-wajepa"
+    # the three seeds really are different samples of the same scene
+    a = submissions[0]["first_stage_predictions"][0][first[0]].poses
+    b = submissions[3]["first_stage_predictions"][0][first[0]].poses
+    assert not np.allclose(a, b)
+    assert not list(tmp_path.rglob(".tmp-*"))  # atomic writes leave no temporary file
+
+
+def test_read_submission_rejects_a_stage_that_is_not_a_one_element_list(tmp_path):
+    bad = build_submission({"0" * 16: Trajectory(_poses(0), SAMPLING)}, {})
+    bad["second_stage_predictions"] = {}
+    path = tmp_path / SUBMISSION_FILE
+    path.write_bytes(pickle.dumps(bad))
+    with pytest.raises(ScoringError, match="second_stage_predictions.*one-element list"):
+        read_submission(path)
+    with pytest.raises(ScoringError, match="lacks key"):
+        write_submission(path, {"team_name": "x"})
+
+
+def test_precomputed_agent_serves_the_trajectory_of_the_scenes_initial_token(tmp_path):
+    original, synthetic = "0123456789abcdef", "0123456789abcdef1"
+    path = tmp_path / SUBMISSION_FILE
+    write_submission(path, build_submission({original: Trajectory(_poses(1), SAMPLING)},
+                                            {synthetic: Trajectory(_poses(2), SAMPLING)}))
+    agent = PrecomputedTrajectoryAgent(SAMPLING, str(path))
+    assert agent.requires_scene is True
+    assert agent.get_sensor_config() == devkit.SensorConfig.build_no_sensors()
+    agent.initialize()
+    scene = lambda token: SimpleNamespace(scene_metadata=SimpleNamespace(initial_token=token))  # noqa: E731
+    np.testing.assert_array_equal(agent.compute_trajectory(None, scene(original)).poses, _poses(1))
+    np.testing.assert_array_equal(agent.compute_trajectory(None, scene(synthetic)).poses, _poses(2))
+    with pytest.raises(KeyError, match="fedcba9876543210"):
+        agent.compute_trajectory(None, scene("fedcba9876543210"))
+    with pytest.raises(ValueError, match="requires_scene"):
+        agent.compute_trajectory(None)
+
+
+# ------------------------------------------------------------------------------- batching
+
+
+def test_batched_seeds_give_the_same_trajectories_as_seed_by_seed_and_scene_by_scene():
+    tokens = _tokens(7)
+    seeds = [0, 1, 2, 5, 9]
+    agent = FakeSeededAgent()
+    dataset = SceneFeatureDataset(tokens, FakeInputLoader(tokens), agent.get_feature_builders())
+    batched, _ = sample_seed_trajectories(agent, dataset, seeds, batch_size=3, progress=False)
+    # all seeds in one call per batch of scenes: ceil(7 / 3) = 3 calls of sizes 3, 3, 1
+    assert agent.calls == [(3, tuple(seeds)), (3, tuple(seeds)), (1, tuple(seeds))]
+    for j, seed in enumerate(seeds):
+        alone, _ = sample_seed_trajectories(FakeSeededAgent(), dataset, [seed], batch_size=1, progress=False)
+        for token in tokens:
+            assert batched[token].shape == (len(seeds), 8, 3)
+            np.testing.assert_array_equal(batched[token][j], alone[token][0])
+    # each token got its own scene's poses (no shuffling across the batch)
+    assert not np.allclose(batched[tokens[0]], batched[tokens[1]])
+
+
+def test_failing_token_is_left_out_and_reported_and_done_tokens_are_not_recomputed():
+    tokens = _tokens(5)
+    agent = FakeSeededAgent()
+    dataset = SceneFeatureDataset(tokens, FakeInputLoader(tokens, broken=[tokens[2]]), agent.get_feature_builders())
+    done = {tokens[0]: np.zeros((2, 8, 3), np.float32)}
+    poses, failures = sample_seed_trajectories(agent, dataset, [4, 6], batch_size=2, progress=False, done=done)
+    assert sorted(poses) == sorted(set(tokens) - {tokens[2]})
+    assert list(failures) == [tokens[2]] and "missing camera image" in failures[tokens[2]]
+    np.testing.assert_array_equal(poses[tokens[0]], 0.0)  # kept from `done`, not resampled
+    assert sum(b for b, _ in agent.calls) == 3  # tokens 1, 3, 4 only
+    with pytest.raises(ScoringError, match="cannot build"):
+        sample_seed_trajectories(FakeSeededAgent(), dataset, [4], batch_size=2, progress=False, fail_fast=True)
+
+
+def test_wrong_output_shape_of_the_agent_is_an_error_naming_the_expected_shape():
+    class BadAgent(FakeSeededAgent):
+        def sample_trajectories(self, features, seeds):
+            return torch.zeros(features["x"].shape[0], 8, 3)
+
+    tokens = _tokens(2)
+    dataset = SceneFeatureDataset(tokens, FakeInputLoader(tokens), [FakeBuilder()])
+    with pytest.raises(ScoringError, match=r"\[B, S, num_poses, 3\] = \(2, 1, 8, 3\)"):
+        sample_seed_trajectories(BadAgent(), dataset, [0], batch_size=2, progress=False)
+
+
+def test_partial_trajectories_resume_only_for_the_same_seeds(tmp_path):
+    path = tmp_path / "trajectories.partial.pkl"
+    tokens = _tokens(3)
+    save_partial(path, [0, 1], {tokens[0]: np.ones((2, 8, 3), np.float32)})
+    assert sorted(load_partial(path, [0, 1], tokens)) == [tokens[0]]
+    assert load_partial(path, [0, 2], tokens) == {}
+    assert load_partial(path, [0, 1], tokens[1:]) == {}
+
+
+# ------------------------------------------------------------------------------- resumability
+
+
+ONE_STAGE_COLUMNS = [
+    "no_at_fault_collisions", "drivable_area_compliance", "driving_direction_compliance",
+    "traffic_light_compliance", "ego_progress", "time_to_collision_within_bound", "lane_keeping",
+    "history_comfort", "two_frame_extended_comfort",
+]
+
+
+def _write_one_stage_csv(path: Path, tokens: Sequence[str], score: float) -> Path:
+    """A CSV in the format of NAVSIM's run_pdm_score_one_stage.py (leading index column)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    header = ",token,valid," + ",".join(ONE_STAGE_COLUMNS) + ",score"
+    rows = [f"{i},{t},True," + ",".join(["1.0"] * 9) + f",{score}" for i, t in enumerate(tokens)]
+    rows.append(f"{len(tokens)},average_all_frames,True," + ",".join(["1.0"] * 9) + f",{score}")
+    path.write_text("\n".join([header, *rows]) + "\n")
+    return path
+
+
+def test_a_seed_with_a_csv_is_not_scored_again_and_one_with_a_pickle_is_not_resampled(tmp_path):
+    tokens = _tokens(3)
+    _write_one_stage_csv(seed_dir(tmp_path, 0) / "2025.01.01.00.00.00.csv", tokens, 0.8)
+    write_submission(seed_dir(tmp_path, 1) / SUBMISSION_FILE, build_submission({}, {}))
+    plan = plan_seeds(tmp_path, [0, 1, 2])
+    assert plan.need_trajectories == [2]
+    assert plan.need_scoring == [1, 2]
+
+    sampled: List[List[int]] = []
+    scored: List[int] = []
+
+    def compute(seeds: List[int]) -> None:
+        sampled.append(seeds)
+        for seed in seeds:
+            write_submission(seed_dir(tmp_path, seed) / SUBMISSION_FILE, build_submission({}, {}))
+
+    def score(seed: int, output_dir: Path, filter_off: bool) -> Path:
+        scored.append(seed)
+        assert (seed_dir(tmp_path, seed) / SUBMISSION_FILE).is_file()
+        csv = _write_one_stage_csv(output_dir / "2025.01.02.00.00.00.csv", tokens, 0.7 + 0.01 * seed)
+        write_seed_metadata(csv, {"split": "navtest", "human_penalty_filter": True, "epdms_variant": "EPDMS", "seed": seed})
+        return csv
+
+    main_csvs, off_csvs = execute_plan(tmp_path, plan, compute, score)
+    assert sampled == [[2]] and scored == [1, 2] and off_csvs == []
+    assert [p.parent.name for p in main_csvs] == ["seed_0", "seed_1", "seed_2"]
+    # a second run finds everything done and does nothing
+    again = plan_seeds(tmp_path, [0, 1, 2])
+    assert again.need_trajectories == [] and again.need_scoring == []
+    markdown = write_summary(tmp_path, main_csvs)
+    assert "Mean" in markdown and "Number of seeds | 3" in markdown
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["metrics"]["EPDMS"]["n"] == 3
+    assert summary["metrics"]["EPDMS"]["mean"] == pytest.approx(100 * (0.8 + 0.71 + 0.72) / 3)
+
+
+def test_filter_off_runs_are_planned_separately_and_reuse_the_pickle(tmp_path):
+    tokens = _tokens(2)
+    _write_one_stage_csv(seed_dir(tmp_path, 0) / "2025.01.01.00.00.00.csv", tokens, 0.8)
+    write_submission(seed_dir(tmp_path, 0) / SUBMISSION_FILE, build_submission({}, {}))
+    plan = plan_seeds(tmp_path, [0], with_filter_off=True)
+    assert plan.need_trajectories == [] and plan.need_scoring == [] and plan.need_scoring_filter_off == [0]
+
+
+def test_find_seed_csv_ignores_nested_folders_and_picks_the_newest(tmp_path):
+    directory = seed_dir(tmp_path, 3)
+    assert find_seed_csv(directory) is None
+    _write_one_stage_csv(directory / "filter_off" / "2025.01.01.00.00.00.csv", _tokens(1), 0.5)
+    assert find_seed_csv(directory) is None
+    old = _write_one_stage_csv(directory / "2025.01.01.00.00.00.csv", _tokens(1), 0.5)
+    new = _write_one_stage_csv(directory / "2025.01.01.00.00.09.csv", _tokens(1), 0.5)
+    import os
+
+    os.utime(old, (1, 1))
+    assert find_seed_csv(directory) == new
+
+
+# ------------------------------------------------------------------------------- overrides / CLI
+
+
+def test_scoring_overrides_drop_the_users_agent_and_serve_the_seeds_pickle(tmp_path):
+    user = [
+        "train_test_split=navhard_two_stage", "agent=wa_jepa_agent", "agent.checkpoint_path=/ckpt/a.ckpt",
+        "+agent.config.seed=3", "worker=single_machine_thread_pool", "metric_cache_path=/cache",
+        "synthetic_scenes_path=/data/navhard_two_stage/synthetic_scene_pickles",
+    ]
+    overrides = scoring_overrides(user, tmp_path / "seed_4" / SUBMISSION_FILE, tmp_path / "seed_4")
+    assert not any("wa_jepa_agent" in o or "checkpoint_path" in o or "config.seed" in o for o in overrides)
+    for kept in ("train_test_split=navhard_two_stage", "worker=single_machine_thread_pool", "metric_cache_path=/cache"):
+        assert kept in overrides
+    assert "agent._target_=navsim_wajepa.eval.multiseed.PrecomputedTrajectoryAgent" in overrides
+    assert f"+agent.submission_path='{(tmp_path / 'seed_4' / SUBMISSION_FILE).resolve()}'" in overrides
+    assert f"output_dir='{(tmp_path / 'seed_4').resolve()}'" in overrides
+    assert "experiment_name=wajepa_multiseed" in overrides
+    off = scoring_overrides(user + ["experiment_name=mine", "output_dir=/elsewhere", "scorer.config.human_penalty_filter=true"],
+                            tmp_path / "p.pkl", tmp_path, filter_off=True)
+    assert "scorer.config.human_penalty_filter=false" in off and "experiment_name=wajepa_multiseed" not in off
+    assert "output_dir=/elsewhere" not in off and "scorer.config.human_penalty_filter=true" not in off
+
+
+def test_without_the_devkit_score_fails_with_install_instructions(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(devkit, "HAVE_NAVSIM", False)
+    code = score_cli(["--out", str(tmp_path / "out"), "train_test_split=navtest", "agent=wa_jepa_agent"])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "NAVSIM devkit" in err and "autonomousvision/navsim" in err and "nuplan-devkit" in err
+    assert "README" in err and "not" in err and "PyPI" in err
+    assert not (tmp_path / "out").exists()  # nothing was started
+
+
+def test_cli_rejects_arguments_that_are_neither_options_nor_overrides(tmp_path):
+    with pytest.raises(SystemExit):
+        multiseed.parse_score_args(["--out", str(tmp_path), "navtest"])
+    args, overrides = multiseed.parse_score_args(["--out", str(tmp_path), "--seeds", "0-2,7", "train_test_split=navtest"])
+    assert args.seeds == [0, 1, 2, 7] and overrides == ["train_test_split=navtest"]
+    with pytest.raises(SystemExit):
+        multiseed.parse_score_args(["--out", str(tmp_path), "--seeds", "1,1"])
+
+
+def test_real_tiny_agent_batched_seeds_match_seed_by_seed_through_the_sampling_pass():
+    from navsim_wajepa.agent.agent import WAJEPAAgent
+    from navsim_wajepa.agent.config import WAJEPAAgentConfig
+
+    config = WAJEPAAgentConfig(encoder_arch="vit_tiny", activation_checkpointing=False, image_size=(64, 128),
+                               predictor_width=64, predictor_depth=2, predictor_heads=4, autocast_dtype=None)
+    torch.manual_seed(0)
+    agent = WAJEPAAgent(SAMPLING, config).eval()
+    with torch.no_grad():  # untrained zero-initialised outputs would make every seed identical
+        for parameter in agent.model.predictor.parameters():
+            parameter.normal_(0.0, 0.05)
+
+    class RandomSceneBuilder:
+        def compute_features(self, agent_input: float) -> Dict[str, torch.Tensor]:
+            generator = torch.Generator().manual_seed(int(agent_input))
+            return {
+                "cameras": torch.randint(0, 255, (4, 4, 3, 64, 128), dtype=torch.uint8, generator=generator),
+                "ego_state": torch.randn(8, generator=generator),
+                "history_actions": torch.randn(4, 3, generator=generator),
+            }
+
+    tokens = _tokens(3)
+    dataset = SceneFeatureDataset(tokens, FakeInputLoader(tokens), [RandomSceneBuilder()])
+    seeds = [0, 4, 9]
+    batched, _ = sample_seed_trajectories(agent, dataset, seeds, batch_size=2, progress=False)
+    for j, seed in enumerate(seeds):
+        alone, _ = sample_seed_trajectories(agent, dataset, [seed], batch_size=1, progress=False)
+        for token in tokens:
+            np.testing.assert_allclose(batched[token][j], alone[token][0], atol=1e-4)
+    assert np.abs(batched[tokens[0]][0] - batched[tokens[0]][1]).max() > 1e-2  # seeds differ
