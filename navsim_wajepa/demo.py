@@ -125,7 +125,7 @@ def run_demo(out_dir: Path, settings: DemoSettings, seed: int = 0, progress: boo
     t = time.time()
     num_logs = settings.train_logs + settings.test_logs
     write_world(world, split=split, num_logs=num_logs, num_frames=settings.frames, seed=seed,
-                image_size=settings.render_size, maps=False)
+                image_size=settings.render_size, maps=False, write_lidar=False, progress=progress)
     t = stamp("world", t)
     logs_reader = OpenSceneLogs.from_data_root(world, split, scene_filter=SceneFilter(num_history_frames=4,
                                                                                       num_future_frames=8, frame_interval=1))
@@ -181,7 +181,7 @@ def run_demo(out_dir: Path, settings: DemoSettings, seed: int = 0, progress: boo
     mlp = train_ego_mlp(train_ego, train_traj, steps=settings.mlp_steps, seed=seed)
     mlp_pred = mlp(ego).detach().numpy()
 
-    boxes, polygons = _scene_geometry(test_entries, world)
+    boxes, polygons = _scene_geometry(test_entries, world, split)
     wajepa = openloop.evaluate_open_loop(np.transpose(pred, (1, 0, 2, 3)), gt, boxes=boxes, polygons=polygons)
     baseline_cv = openloop.evaluate_open_loop(cv, gt, boxes=boxes, polygons=polygons)
     baseline_mlp = openloop.evaluate_open_loop(mlp_pred, gt, boxes=boxes, polygons=polygons)
@@ -217,13 +217,13 @@ def _scalars(metrics: Dict[str, Any]) -> Dict[str, float]:
     return {k: float(v) for k, v in metrics.items() if k in ("ade", "fde", "collision_rate", "drivable_area_violation_rate")}
 
 
-def _scene_geometry(entries, world: Path):
+def _scene_geometry(entries, world: Path, split: str):
     """Other vehicles' boxes at each future step in the current ego frame, and the drivable
     area in the current ego frame, per held-out scene."""
     from .data.synthetic import load_world_geometry
     from .devkit import convert_absolute_to_relative_se2_array
 
-    geometry = load_world_geometry(world)
+    drivable: Dict[str, Any] = {}
     boxes, polygons = [], []
     for log_name, _, get_scene in entries:
         scene = get_scene()
@@ -234,7 +234,9 @@ def _scene_geometry(entries, world: Path):
             pose_in_current = convert_absolute_to_relative_se2_array(current, np.asarray(frame.ego_status.ego_pose)[None])[0]
             steps.append(openloop.boxes_to_current_frame(np.asarray(frame.annotations.boxes), pose_in_current))
         boxes.append(steps)
-        polygons.append(openloop.world_to_ego_polygon(geometry.drivable_area(log_name), current))
+        if log_name not in drivable:
+            drivable[log_name] = load_world_geometry(world, split, log_name)["drivable_area"]
+        polygons.append(openloop.world_to_ego_polygon(drivable[log_name], current))
     return boxes, polygons
 
 

@@ -180,11 +180,60 @@ def main(argv=None) -> int:
           f"CPU decode {decode_s * 1e3:.1f} ms/sample ({decode_s / 48 * 1e3:.2f} ms/image), "
           f"round-trip mean |diff| {payload_error:.2f} levels")
 
+    input_share = training_step_input_share(args.repeat)
+
     print("\n== goals ==")
     print(f"decode speed-up >= 4x: {speedup:.2f}x -> {'met' if speedup >= 4 else 'NOT met'}")
     jpeg_mb = sizes["jpeg payload"] / 1e6
     print(f"jpeg sample <= 3 MB:   {jpeg_mb:.2f} MB -> {'met' if jpeg_mb <= 3 else 'NOT met'}")
+    print(f"jpeg input cost < 10% of the tiny training step: {input_share * 100:.1f}% -> "
+          f"{'met' if input_share < 0.10 else 'NOT met'}")
     return 0
+
+
+def training_step_input_share(repeat: int, batch_size: int = 8) -> float:
+    """Decode cost of the ``jpeg`` cache inside ``forward`` against the model time of one training
+    step (forward + compute_loss + backward) of the CPU tiny agent (``wa_jepa_agent_tiny`` sizes,
+    64x128 images), both measured here on the same batch."""
+    from navsim_wajepa.agent.agent import WAJEPAAgent
+    from navsim_wajepa.agent.config import WAJEPAAgentConfig
+    from navsim_wajepa.data.cameras import decode_jpeg_payload, encode_jpeg_payload
+    from navsim_wajepa.devkit import TrajectorySampling
+
+    cfg = WAJEPAAgentConfig(encoder_arch="vit_tiny", activation_checkpointing=False, image_size=(64, 128),
+                            predictor_width=64, predictor_depth=2, predictor_heads=4, autocast_dtype=None)
+    agent = WAJEPAAgent(TrajectorySampling(time_horizon=4, interval_length=0.5), cfg)
+    gen = torch.Generator().manual_seed(0)
+    smooth = torch.nn.functional.interpolate(torch.rand(batch_size * 48, 3, 8, 16, generator=gen), size=(64, 128),
+                                             mode="bilinear", align_corners=False)
+    images = (smooth * 255).to(torch.uint8).view(batch_size, 4, 12, 3, 64, 128)
+    history, future = images[:, :, :4].contiguous(), images[:, :, 4:].contiguous()
+    features = {"cameras": history, "ego_state": torch.randn(batch_size, 8), "history_actions": torch.randn(batch_size, 4, 3)}
+    targets = {"future_cameras": future, "trajectory": torch.randn(batch_size, 8, 3)}
+    hp, hl = encode_jpeg_payload(history, quality=90)
+    fp, fl = encode_jpeg_payload(future, quality=90)
+
+    def model_step():
+        agent.zero_grad()
+        agent.compute_loss(features, targets, agent.forward(features)).backward()
+
+    def decode_inputs():
+        decode_jpeg_payload(hp, hl, device="cpu")
+        decode_jpeg_payload(fp, fl, device="cpu")
+
+    model_step()
+    model_s = float(np.median([_timed(model_step) for _ in range(max(3, repeat))]))
+    decode_s = float(np.median([_timed(decode_inputs) for _ in range(max(3, repeat))]))
+    print(f"\n== jpeg cache in the training step (tiny agent, batch {batch_size}, 48 images of 64x128 per sample) ==")
+    print(f"model step {model_s * 1e3:.1f} ms, jpeg decode of its inputs {decode_s * 1e3:.1f} ms "
+          f"-> {decode_s / model_s * 100:.1f}% of the model time")
+    return decode_s / model_s
+
+
+def _timed(function) -> float:
+    start = time.perf_counter()
+    function()
+    return time.perf_counter() - start
 
 
 if __name__ == "__main__":
