@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pickle
+import pickletools
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +34,33 @@ IMAGE_SIZE = (96, 54)
 def _yaw(quat) -> float:
     w, x, y, z = quat
     return float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+
+
+def _pickle_globals(data: bytes):
+    """'module.name' of every GLOBAL / STACK_GLOBAL opcode of a pickle byte stream."""
+    names, strings, memo = [], [], {}
+    for op, arg, _ in pickletools.genops(data):
+        if op.name == "GLOBAL":
+            names.append(arg.replace(" ", "."))
+        elif op.name in ("SHORT_BINUNICODE", "BINUNICODE", "BINUNICODE8", "UNICODE"):
+            strings.append(arg)
+        elif op.name == "MEMOIZE":
+            memo[len(memo)] = strings[-1] if strings else None
+        elif op.name in ("BINPUT", "LONG_BINPUT", "PUT"):
+            memo[int(arg)] = strings[-1] if strings else None
+        elif op.name in ("BINGET", "LONG_BINGET", "GET"):
+            strings.append(memo.get(int(arg)))
+        elif op.name == "STACK_GLOBAL":
+            names.append(f"{strings[-2]}.{strings[-1]}")
+    return names
+
+
+def _assert_numpy1_loadable(data: bytes, where) -> None:
+    names = _pickle_globals(data)
+    assert names, where
+    private = [n for n in names if n.startswith(("numpy._core", "numpy.core"))]
+    assert not private, f"{where}: {private}"
+    assert b"numpy._core" not in data and b"numpy.core" not in data, where
 
 
 def _load_logs(info):
@@ -257,6 +285,7 @@ def test_two_stage_scenes_are_scene_pickles_with_17_character_tokens_and_a_mappi
     assert mapping and mapping == info.two_stage_mapping
     assert scene_filter["include_synthetic_scenes"] is True and scene_filter["num_future_frames"] == 8
     assert scene_filter["synthetic_scene_tokens"] == scene_filter["reactive_synthetic_initial_tokens"] == info.synthetic_scene_tokens
+    _two_stage_tokens_are_unique(mapping, scene_filter)
     original = {f["token"]: (name, f) for name, frames in logs.items() for f in frames}
     for now, prev, pairs in mapping:
         assert isinstance(now, str) and isinstance(prev, str) and now in scene_filter["tokens"] and prev in scene_filter["tokens"]
@@ -308,3 +337,75 @@ def test_bad_arguments_name_the_field():
         write_world(Path("/nonexistent/never"), num_frames=5)
     with pytest.raises(ValueError, match="split"):
         write_world(Path("/nonexistent/never"), split="a/b")
+
+
+def test_portable_pickles_name_no_numpy_core_module_and_restore_value_dtype_and_shape():
+    payload = {
+        "rotation": np.arange(9, dtype=np.float64).reshape(3, 3) / 7.0,
+        "ints": np.array([[1, -2], [3, 2**40]], dtype=np.int64),
+        "small_ints": np.array([0, 255], dtype=np.uint8),
+        "floats32": np.array([0.1, 1e-30, -3.5], dtype=np.float32),
+        "mask": np.array([True, False]),
+        "zero_d": np.array(2.5),
+        "empty_boxes": np.zeros((0, 7), dtype=np.float32),
+        "names": np.array(["vehicle", "pedestrian"], dtype=object),
+        "unicode": np.array(["a", "bcd"]),
+        "fortran": np.asfortranarray(np.arange(6.0).reshape(2, 3)),
+        "scalars": [np.float64(1 / 3), np.float32(0.1), np.int64(-7), np.bool_(True), np.uint8(200)],
+        "dtype": np.dtype("<f4"),
+        "plain": [1, 2.0, "x", None, (3, 4)],
+    }
+    data = synthetic.dump_portable_pickle(payload)
+    _assert_numpy1_loadable(data, "payload")
+    assert set(_pickle_globals(data)) <= {"numpy.array", "numpy.reshape", "numpy.dtype", "_operator.getitem"}
+    loaded = pickle.loads(data)
+    for key in ("rotation", "ints", "small_ints", "floats32", "mask", "zero_d", "empty_boxes", "names", "unicode", "fortran"):
+        a, b = payload[key], loaded[key]
+        assert type(b) is np.ndarray and b.dtype == a.dtype and b.shape == a.shape and np.array_equal(a, b), key
+        assert b.flags.writeable, key
+    for a, b in zip(payload["scalars"], loaded["scalars"]):
+        assert type(b) is type(a) and b == a
+    assert loaded["dtype"] == np.dtype("<f4") and loaded["plain"] == payload["plain"]
+    with pytest.raises(TypeError, match="object arrays"):
+        synthetic.dump_portable_pickle(np.array([[1], None], dtype=object))
+
+
+def test_every_pickle_of_the_world_is_loadable_by_numpy_1(world):
+    info, _ = world
+    paths = sorted(info.out_dir.rglob("*.pkl"))
+    kinds = {p.relative_to(info.out_dir).parts[0] for p in paths}
+    assert kinds == {"navsim_logs", "synthetic_world", "mini_two_stage"}
+    for path in paths:
+        _assert_numpy1_loadable(path.read_bytes(), path)
+    assert not [p for p in info.out_dir.rglob("*") if p.name.endswith(".tmp")]
+
+
+def _two_stage_tokens_are_unique(mapping, scene_filter) -> None:
+    entry_tokens = [t for now, prev, _ in mapping for t in (now, prev)]
+    assert len(entry_tokens) == len(set(entry_tokens)), entry_tokens
+    second = [t for _, _, pairs in mapping for pair in pairs for t in pair]
+    assert len(second) == len(set(second)) and not set(second) & set(entry_tokens)
+    for key in ("tokens", "synthetic_scene_tokens", "reactive_synthetic_initial_tokens"):
+        assert len(scene_filter[key]) == len(set(scene_filter[key])), key
+    assert scene_filter["tokens"] == entry_tokens and scene_filter["synthetic_scene_tokens"] == second
+
+
+def test_two_stage_picks_are_two_frames_apart_and_as_many_as_fit():
+    for n in range(0, 12):
+        candidates = list(range(4, 4 + n))
+        for count in range(1, 6):
+            picks = synthetic._two_stage_picks(candidates, count)
+            assert set(picks) <= set(candidates) and all(b - a >= 2 for a, b in zip(picks, picks[1:]))
+            assert len(picks) == min(count, (n + 1) // 2)
+
+
+def test_two_stage_mapping_never_reuses_a_token_even_when_the_log_is_short(tmp_path, monkeypatch):
+    # 24 frames leave current frames 4..7 for three scenes: adjacent picks would share a token
+    monkeypatch.setattr(synthetic, "_render_frame", lambda *args, **kwargs: None)
+    info = write_world(tmp_path / "w", split="mini", num_logs=1, num_frames=24, image_size=(32, 18), maps=False,
+                       write_lidar=False, two_stage=True, two_stage_scenes_per_log=3)
+    cfg = info.config_dir / "train_test_split"
+    mapping = yaml.safe_load((cfg / f"{info.two_stage_config}.yaml").read_text())["reactive_all_mapping"]
+    scene_filter = yaml.safe_load((cfg / "scene_filter" / f"{info.two_stage_config}.yaml").read_text())
+    assert len(mapping) == 2
+    _two_stage_tokens_are_unique(mapping, scene_filter)

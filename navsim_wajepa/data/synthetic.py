@@ -19,13 +19,17 @@ Conventions (nuPlan / OpenScene): ego frame = rear axle, x forward, y left, z up
 quaternions (w, x, y, z); box yaw and position in the frame's ego coordinates. Right-hand
 traffic everywhere (the ``sg-one-north`` map only gets a placeholder road, see ``maps.py``).
 Everything is written under a temporary sibling directory and renamed into place at the end.
+Every pickle goes through ``write_portable_pickle``: it names no ``numpy._core`` / ``numpy.core``
+module, so a world made under numpy 2 loads in NAVSIM's numpy-1 environment (as OpenScene does).
 """
 
 from __future__ import annotations
 
 import argparse
 import hashlib
+import io
 import math
+import operator
 import os
 import pickle
 import shutil
@@ -72,6 +76,8 @@ __all__ = [
     "write_world",
     "make_world_cli",
     "load_world_geometry",
+    "dump_portable_pickle",
+    "write_portable_pickle",
 ]
 
 NUPLAN_MAP_VERSION = "nuplan-maps-v1.0"
@@ -116,6 +122,79 @@ def stable_token(*parts: object, length: int = 16) -> str:
     while len(digest) < length:
         digest += hashlib.sha1(digest.encode("utf8")).hexdigest()
     return digest[:length]
+
+
+# --------------------------------------------------------------------------------------------
+# Pickles readable by numpy 1 and numpy 2
+# --------------------------------------------------------------------------------------------
+
+
+class _Call:
+    """Pickles as ``func(*args)``: lets a reduction nest one call inside another."""
+
+    def __init__(self, func: Callable, args: tuple):
+        self.func, self.args = func, args
+
+    def __reduce__(self):
+        return self.func, self.args
+
+
+class _PortablePickler(pickle.Pickler):
+    """A pickler whose output names only ``numpy.array``, ``numpy.reshape``, ``numpy.dtype`` and
+    ``_operator.getitem`` for numpy data, never ``numpy._core`` (numpy 2) or ``numpy.core``
+    (numpy 1), so the file loads under both majors like a real OpenScene pickle does (NAVSIM
+    pins numpy 1.23.4; numpy 1 cannot import ``numpy._core.*``).
+
+    - array ``a`` -> ``numpy.reshape(numpy.array(a.ravel().tolist(), a.dtype.str), a.shape)``:
+      ``tolist`` gives Python scalars that convert back exactly for bool/int/uint/float/complex
+      dtypes, and the reshape restores 0-d and empty shapes such as (0, 7);
+    - numpy scalar ``x`` -> ``operator.getitem(<0-d array of x>, ())``, which gives back the
+      numpy scalar type itself (``numpy.bool`` is not a name under numpy 1.24-1.26);
+    - ``numpy.dtype`` -> ``numpy.dtype(d.str)``.
+    """
+
+    def reducer_override(self, obj):
+        if isinstance(obj, np.ndarray):
+            if obj.dtype.fields is not None or obj.dtype.kind in "VMm":
+                raise TypeError(f"dump_portable_pickle: arrays of dtype {obj.dtype} are not supported "
+                                "(expected bool, integer, float, complex, string or object arrays)")
+            values = np.asarray(obj).ravel().tolist()
+            if obj.dtype.kind == "O" and any(isinstance(v, (list, tuple, dict, set, np.ndarray)) for v in values):
+                # numpy.array would turn nested containers into extra dimensions
+                raise TypeError("dump_portable_pickle: object arrays must hold scalars (str, numbers, None), "
+                                "found a container element")
+            flat = _Call(np.array, (values, obj.dtype.str))
+            return np.reshape, (flat, tuple(int(d) for d in obj.shape))
+        if isinstance(obj, np.generic):
+            return operator.getitem, (np.asarray(obj), ())
+        if isinstance(obj, np.dtype):
+            if obj.fields is not None:
+                raise TypeError(f"dump_portable_pickle: structured dtype {obj} is not supported")
+            return np.dtype, (obj.str,)
+        return NotImplemented
+
+
+def dump_portable_pickle(obj: object) -> bytes:
+    """``pickle.dumps(obj)`` that numpy 1 and numpy 2 can both load (see ``_PortablePickler``)."""
+    buffer = io.BytesIO()
+    _PortablePickler(buffer, protocol=pickle.HIGHEST_PROTOCOL).dump(obj)
+    return buffer.getvalue()
+
+
+def write_portable_pickle(path, obj: object) -> None:
+    """Write ``dump_portable_pickle(obj)`` to ``path`` atomically (temporary name in the same
+    folder, then renamed)."""
+    path = Path(path)
+    data = dump_portable_pickle(obj)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        os.replace(tmp_name, path)
+    except BaseException:
+        if os.path.exists(tmp_name):
+            os.unlink(tmp_name)
+        raise
 
 
 def _wrap(angle):
@@ -1459,6 +1538,22 @@ def _perturbed_ego(world: LogWorld, first_step: int, last_step: int, t_join: flo
     return steps[keep], xy[keep], heading[keep], vel_ego[keep], acc_ego[keep], s[keep]
 
 
+def _two_stage_picks(candidates: Sequence[int], count: int) -> List[int]:
+    """Up to ``count`` current frames c spread over ``candidates`` (increasing), at least 2
+    apart: each mapping entry uses frames c and c - 1, and NAVSIM's two-stage aggregation
+    (``run_pdm_score.py``) indexes scores by token, so no frame may serve two entries."""
+    picks: List[int] = []
+    if not candidates:
+        return picks
+    for position in np.linspace(0, len(candidates) - 1, max(1, count)):
+        c = max(candidates[int(round(position))], picks[-1] + 2 if picks else candidates[0])
+        if c > candidates[-1]:
+            break
+        if not picks or c != picks[-1]:
+            picks.append(c)
+    return picks
+
+
 def _two_stage_for_log(
     world: LogWorld, renderer: WorldRenderer, sensor_root: Path, scenes_dir: Path, scenes_per_log: int,
     write_lidar: bool, quality: int,
@@ -1470,7 +1565,7 @@ def _two_stage_for_log(
     candidates = list(range(nh, n - 2 * nf))  # current frame c: c-1 has history, c + 2 nf fits the log
     if not candidates:
         return [], [], []
-    picks = sorted({candidates[int(round(i))] for i in np.linspace(0, len(candidates) - 1, max(1, scenes_per_log))})
+    picks = _two_stage_picks(candidates, scenes_per_log)
     tokens = world.frame_tokens
     rays = lidar_rays() if write_lidar else None
     ego_size = np.array([EGO_LENGTH, EGO_WIDTH, EGO_HEIGHT])
@@ -1508,8 +1603,7 @@ def _two_stage_for_log(
                     "extended_traffic_light_data": None,
                     "extended_detections_tracks": None,
                 }
-                with open(scenes_dir / f"{frame_tokens[initial]}.pkl", "wb") as fh:
-                    pickle.dump(scene, fh, protocol=pickle.HIGHEST_PROTOCOL)
+                write_portable_pickle(scenes_dir / f"{frame_tokens[initial]}.pkl", scene)
             pairs.append([now_token, prev_token])
             synthetic += [now_token, prev_token]
         if pairs:
@@ -1749,11 +1843,9 @@ def write_world(
             frames = _render_log(world, renderer, sensor_dir, write_lidar, jpeg_quality, bar)
             if bar is not None:
                 bar.close()
-            with open(logs_dir / f"{world.log_name}.pkl", "wb") as fh:
-                pickle.dump(frames, fh, protocol=pickle.HIGHEST_PROTOCOL)
+            write_portable_pickle(logs_dir / f"{world.log_name}.pkl", frames)
             record = _world_record(world)
-            with open(world_dir / f"{world.log_name}.pkl", "wb") as fh:
-                pickle.dump(record, fh, protocol=pickle.HIGHEST_PROTOCOL)
+            write_portable_pickle(world_dir / f"{world.log_name}.pkl", record)
             if two_stage:
                 m, s1, s2 = _two_stage_for_log(world, renderer, two_dir / "sensor_blobs", two_dir / "synthetic_scene_pickles",
                                                two_stage_scenes_per_log, write_lidar, jpeg_quality)
