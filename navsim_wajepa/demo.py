@@ -45,33 +45,36 @@ from .train.pretrain import Stage1Module, compose_config, run_pretrain
 
 @dataclass
 class DemoSettings:
-    train_logs: int = 6
+    train_logs: int = 8
     test_logs: int = 2
     frames: int = 60
     render_size: tuple = (256, 144)  # (W, H) of the rendered 16:9 camera images
-    image_size: tuple = (64, 128)  # (H, W) the model sees
-    stage1_steps: int = 300
-    stage2_steps: int = 600
+    # (H, W) the model sees. 32x64 (2x4 tokens per camera and tubelet) keeps a CPU step near
+    # 50 ms; at 64x128 the tiny model needs ~4x the time for the same held-out ADE.
+    image_size: tuple = (32, 64)
+    stage1_steps: int = 400
+    stage2_steps: int = 2500
     batch_size: int = 8
-    mlp_steps: int = 600
+    mlp_steps: int = 1000
 
     @classmethod
     def quick(cls) -> DemoSettings:
-        return cls(train_logs=3, test_logs=1, frames=40, stage1_steps=40, stage2_steps=150, mlp_steps=200)
+        return cls(train_logs=3, test_logs=1, frames=40, stage1_steps=60, stage2_steps=600, mlp_steps=300)
 
 
-def _write_json(path: Path, data: Dict[str, Any]) -> None:
+def _write_text(path: Path, text: str) -> None:
+    """Write atomically: a temporary file in the same folder, then rename."""
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
     with os.fdopen(fd, "w") as f:
-        json.dump(data, f, indent=2, default=float)
+        f.write(text)
     os.replace(tmp, path)
 
 
 def _tiny_agent_config(settings: DemoSettings, stats: Dict[str, Any], stage1_checkpoint: Optional[str]) -> WAJEPAAgentConfig:
     return WAJEPAAgentConfig(
         encoder_arch="vit_tiny", activation_checkpointing=False, image_size=settings.image_size,
-        predictor_width=64, predictor_depth=2, predictor_heads=4, lr_encoder=3e-4, lr_scene_projector=1e-3,
-        lr_predictor=1e-3, warmup_steps=20, total_steps=settings.stage2_steps, ema_momentum=0.99,
+        predictor_width=64, predictor_depth=2, predictor_heads=4, lr_encoder=1e-3, lr_scene_projector=3e-3,
+        lr_predictor=3e-3, warmup_steps=20, total_steps=settings.stage2_steps, ema_momentum=0.99,
         autocast_dtype=None, stage1_checkpoint=stage1_checkpoint,
         action_mean=stats["action_mean"], action_std=stats["action_std"],
     )
@@ -83,8 +86,8 @@ def _stage1(world: Path, split: str, out: Path, settings: DemoSettings, objectiv
         f"data.batch_size={settings.batch_size}", f"data.val_fraction={settings.test_logs / (settings.train_logs + settings.test_logs)}",
         f"output_dir={out}", f"trainer.max_steps={settings.stage1_steps}", f"optim.total_steps={settings.stage1_steps}",
         f"model.future_objective={objective}", "trainer.enable_progress_bar=false", "trainer.enable_model_summary=false",
-        "trainer.check_val_every_n_epoch=100000", "optim.lr_encoder=3e-4", "optim.lr_predictor=1e-3",
-        "optim.lr_scene_projector=1e-3", "model.predictor_width=64",
+        "trainer.check_val_every_n_epoch=100000", "optim.lr_encoder=1e-3", "optim.lr_predictor=3e-3",
+        "optim.lr_scene_projector=3e-3", "model.predictor_width=64",
     ]
     return run_pretrain(compose_config(overrides, "pretrain_tiny"))
 
@@ -185,7 +188,7 @@ def run_demo(out_dir: Path, settings: DemoSettings, seed: int = 0, progress: boo
     wajepa = openloop.evaluate_open_loop(np.transpose(pred, (1, 0, 2, 3)), gt, boxes=boxes, polygons=polygons)
     baseline_cv = openloop.evaluate_open_loop(cv, gt, boxes=boxes, polygons=polygons)
     baseline_mlp = openloop.evaluate_open_loop(mlp_pred, gt, boxes=boxes, polygons=polygons)
-    per_seed_ade = [s["ade"] for s in wajepa["per_seed"]]
+    per_seed_ade = wajepa["per_seed"]["ade"]
     ade_stats = seed_statistics(per_seed_ade)
     t = stamp("evaluation", t)
 
@@ -207,9 +210,9 @@ def run_demo(out_dir: Path, settings: DemoSettings, seed: int = 0, progress: boo
                    "stage2": stage2_losses},
         "timings_s": timings, "plots": plots,
     }
-    _write_json(out_dir / "results.json", results)
+    _write_text(out_dir / "results.json", json.dumps(results, indent=2, default=float))
     results["table"] = results_table(results)
-    (out_dir / "results.md").write_text(results["table"] + "\n")
+    _write_text(out_dir / "results.md", results["table"] + "\n")
     return results
 
 
