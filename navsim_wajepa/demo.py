@@ -246,10 +246,12 @@ def _scene_geometry(entries, world: Path, split: str):
 def _plots(out_dir: Path, gt, pred, cv, mlp_pred, polygons, stage1, stage2_losses, temporal) -> Dict[str, str]:
     from .eval import plots
 
+    pick = np.unique(np.linspace(0, len(gt) - 1, min(6, len(gt))).round().astype(int))  # spread over the logs
     paths = {
-        "bev_trajectories": plots.plot_bev_trajectories(out_dir / "bev_trajectories.png", gt, pred,
-                                                        {"constant velocity": cv, "ego-status MLP": mlp_pred},
-                                                        polygons=polygons),
+        "bev_trajectories": plots.plot_bev_trajectories(
+            out_dir / "bev_trajectories.png", gt[pick], pred[pick],
+            {"constant velocity": cv[pick], "ego-status MLP": mlp_pred[pick]},
+            polygons=[polygons[i] for i in pick], titles=[f"held-out scene {i}" for i in pick]),
         "pca_future_latents": plots.plot_pca_maps(out_dir / "pca_future_latents.png",
                                                   {"flow matching": temporal["flow"]["pca"],
                                                    "regression": temporal["regression"]["pca"]}),

@@ -63,7 +63,15 @@ def plot_bev_trajectories(path: Path, ground_truth: np.ndarray, predictions: np.
             ax.plot(-traj[i, :, 1], traj[i, :, 0], "--", color=color, lw=1.5, label=name)
         ax.plot(-ground_truth[i, :, 1], ground_truth[i, :, 0], "k.-", lw=2, label="ground truth")
         ax.plot([0], [0], "r^", ms=8)
-        ax.set_aspect("equal", adjustable="datalim")
+        # Frame the trajectories, not the (much larger) drivable area around them.
+        pts = [ground_truth[i, :, :2], predictions[i, :, :, :2].reshape(-1, 2), np.zeros((1, 2))]
+        pts += [traj[i, :, :2] for traj in (baselines or {}).values()]
+        xy = np.concatenate(pts)
+        centre = (xy.max(0) + xy.min(0)) / 2
+        half = max(float((xy.max(0) - xy.min(0)).max()) / 2 + 5.0, 10.0)
+        ax.set_xlim(-centre[1] - half, -centre[1] + half)
+        ax.set_ylim(centre[0] - half, centre[0] + half)
+        ax.set_aspect("equal", adjustable="box")
         ax.set_title(titles[i] if titles else f"scene {i}", fontsize=9)
         ax.set_xlabel("-y [m] (left is left)")
         ax.set_ylabel("x [m] (forward)")
