@@ -1737,9 +1737,14 @@ class WorldInfo:
         cpu = ("trainer.params.accelerator=cpu trainer.params.strategy=auto trainer.params.precision=32 "
                "dataloader.params.num_workers=0 dataloader.params.prefetch_factor=null")
         split = f"train_test_split={self.split_config}"
+        # NAVSIM intersects the split's logs with cfg.train_logs / cfg.val_logs (its navtrain
+        # log lists), so training on the synthetic logs must name them.
+        names = sorted(self.log_names)
+        train_names, val_names = (names[:-1], names[-1:]) if len(names) > 1 else (names, names)
+        logs = f"'train_logs=[{','.join(train_names)}]' 'val_logs=[{','.join(val_names)}]'"
         cmds = [
             f"{script}/run_dataset_caching.py {split} {sp} agent=ego_status_mlp_agent experiment_name=synthetic_dataset_caching worker=sequential",
-            f"{script}/run_training.py {split} {sp} agent=ego_status_mlp_agent experiment_name=synthetic_training trainer.params.max_epochs=1 {cpu}",
+            f"{script}/run_training.py {split} {sp} agent=ego_status_mlp_agent experiment_name=synthetic_training {logs} trainer.params.max_epochs=1 {cpu}",
             f"{script}/run_metric_caching.py {split} {sp} metric_cache_path=$NAVSIM_EXP_ROOT/metric_cache_{self.split} worker=sequential",
             f"{script}/run_pdm_score_one_stage.py {split} {sp} agent={agent} experiment_name=synthetic_{agent} "
             f"metric_cache_path=$NAVSIM_EXP_ROOT/metric_cache_{self.split} worker=sequential",
