@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,6 +38,7 @@ from .eval import openloop
 from .eval.baselines import constant_velocity_trajectory, train_ego_mlp
 from .eval.stats import format_table, seed_statistics
 from .eval.temporal import target_referenced_pca, temporal_metrics
+from .fileio import atomic_write_text
 from .train.navsim_loop import SceneFeatureDataset, scene_entries, train_agent
 from .train.pretrain import Stage1Module, compose_config, run_pretrain
 
@@ -60,14 +60,6 @@ class DemoSettings:
     @classmethod
     def quick(cls) -> DemoSettings:
         return cls(train_logs=3, test_logs=1, frames=40, stage1_steps=60, stage2_steps=600, mlp_steps=300)
-
-
-def _write_text(path: Path, text: str) -> None:
-    """Write atomically: a temporary file in the same folder, then rename."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
 
 
 def _tiny_agent_config(settings: DemoSettings, stats: Dict[str, Any], stage1_checkpoint: Optional[str]) -> WAJEPAAgentConfig:
@@ -210,9 +202,9 @@ def run_demo(out_dir: Path, settings: DemoSettings, seed: int = 0, progress: boo
                    "stage2": stage2_losses},
         "timings_s": timings, "plots": plots,
     }
-    _write_text(out_dir / "results.json", json.dumps(results, indent=2, default=float))
+    atomic_write_text(out_dir / "results.json", json.dumps(results, indent=2, default=float))
     results["table"] = results_table(results)
-    _write_text(out_dir / "results.md", results["table"] + "\n")
+    atomic_write_text(out_dir / "results.md", results["table"] + "\n")
     return results
 
 

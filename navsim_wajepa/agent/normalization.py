@@ -12,16 +12,16 @@ from __future__ import annotations
 import argparse
 import gzip
 import json
-import os
 import pickle
 import sys
-import tempfile
 from pathlib import Path
 from typing import Iterable, List, Optional, Sequence, Union
 
 import numpy as np
 import torch
 from torch import Tensor, nn
+
+from ..fileio import atomic_write_text
 
 ArrayLike = Union[Sequence[float], Sequence[Sequence[float]], np.ndarray, Tensor]
 MIN_STD = 1e-3
@@ -133,11 +133,7 @@ def action_stats_cli(argv: Optional[List[str]] = None) -> int:
     stats = compute_action_stats(trajs)
     text = json.dumps(stats, indent=2)
     if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=args.out.parent, prefix=f".{args.out.name}.")
-        with os.fdopen(fd, "w") as f:
-            f.write(text + "\n")
-        os.replace(tmp, args.out)
+        atomic_write_text(args.out, text + "\n")
     print(text)
     print(
         "\n# paste into the agent config (hydra overrides):\n"

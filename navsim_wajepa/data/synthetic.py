@@ -68,6 +68,7 @@ from navsim_wajepa.data.synthetic_render import (
     lidar_rays,
     simulate_lidar,
 )
+from navsim_wajepa.fileio import atomic_write_bytes
 
 __all__ = [
     "OPENSCENE_CAMERA_NAMES",
@@ -184,17 +185,7 @@ def dump_portable_pickle(obj: object) -> bytes:
 def write_portable_pickle(path, obj: object) -> None:
     """Write ``dump_portable_pickle(obj)`` to ``path`` atomically (temporary name in the same
     folder, then renamed)."""
-    path = Path(path)
-    data = dump_portable_pickle(obj)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp_name, path)
-    except BaseException:
-        if os.path.exists(tmp_name):
-            os.unlink(tmp_name)
-        raise
+    atomic_write_bytes(path, dump_portable_pickle(obj))
 
 
 def _wrap(angle):

@@ -40,13 +40,11 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import pickle
 import re
 import shlex
 import subprocess
 import sys
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Dict, Iterable, List, Optional, Sequence, Tuple
@@ -56,6 +54,7 @@ import torch
 
 from .. import devkit
 from ..devkit import AbstractAgent, SensorConfig, Trajectory
+from ..fileio import atomic_write_bytes
 from .stats import format_table, sidecar_path, summarize_score_csvs, write_text_atomically
 
 logger = logging.getLogger(__name__)
@@ -166,17 +165,7 @@ def validate_submission(submission: Any, source: str) -> None:
 
 
 def _write_bytes_atomically(path: Path, payload: bytes) -> None:
-    """Temporary file in the same folder, then rename: nothing half-written on disk."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=str(path.parent), prefix=".tmp-", suffix=path.name)
-    try:
-        with os.fdopen(handle, "wb") as stream:
-            stream.write(payload)
-        os.replace(temporary, path)
-    except BaseException:
-        if os.path.exists(temporary):
-            os.remove(temporary)
-        raise
+    atomic_write_bytes(path, payload)
 
 
 def write_submission(path: Path, submission: Dict[str, Any]) -> None:

@@ -3,12 +3,12 @@ in the paper's flow-vs-regression figure), and loss curves. Files are written at
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 from typing import Dict, Optional, Sequence
 
 import numpy as np
+
+from ..fileio import atomic_path
 
 
 def _pyplot():
@@ -21,18 +21,12 @@ def _pyplot():
 
 
 def _save(fig, path: Path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".png")
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=110, bbox_inches="tight")
-        os.replace(tmp, path)
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=110, bbox_inches="tight", format="png")
     finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
         _pyplot().close(fig)
-    return path
+    return Path(path)
 
 
 def plot_bev_trajectories(path: Path, ground_truth: np.ndarray, predictions: np.ndarray,

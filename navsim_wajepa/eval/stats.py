@@ -46,7 +46,6 @@ import json
 import math
 import os
 import sys
-import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
@@ -54,6 +53,8 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 import pandas as pd
 from scipy import stats as scipy_stats
+
+from ..fileio import atomic_write_text
 
 # NAVSIM column -> the paper's abbreviation.
 SUB_METRIC_NAMES: Dict[str, str] = {
@@ -579,17 +580,7 @@ def format_table(
 
 def write_text_atomically(path: str, text: str) -> None:
     """Write to a temporary file in the same folder, then rename: never a half-written file."""
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.basename(path))
-    try:
-        with os.fdopen(handle, "w") as stream:
-            stream.write(text)
-        os.replace(temporary, path)
-    except BaseException:
-        if os.path.exists(temporary):
-            os.remove(temporary)
-        raise
+    atomic_write_text(path, text)
 
 
 # --------------------------------------------------------------------------------------

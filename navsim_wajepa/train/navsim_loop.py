@@ -13,9 +13,7 @@ from __future__ import annotations
 
 import functools
 import gzip
-import os
 import pickle
-import tempfile
 from pathlib import Path
 from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
@@ -24,6 +22,8 @@ import torch
 from torch import Tensor
 from torch.utils.data import Dataset
 from tqdm.auto import tqdm
+
+from ..fileio import atomic_path
 
 FeatureTarget = Tuple[Dict[str, Tensor], Dict[str, Tensor]]
 
@@ -54,16 +54,8 @@ class AgentLightningModule(pl.LightningModule):
 
 def dump_feature_target_to_pickle(path: Path, data: Dict[str, Tensor]) -> None:
     """NAVSIM's cache file format (gzip pickle, compresslevel 1), written atomically."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "wb") as raw, gzip.GzipFile(fileobj=raw, mode="wb", compresslevel=1) as f:
-            pickle.dump(data, f)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path) as tmp, gzip.open(tmp, "wb", compresslevel=1) as f:
+        pickle.dump(data, f)
 
 
 def load_feature_target_from_pickle(path: Path) -> Dict[str, Tensor]:
