@@ -45,17 +45,17 @@ from .train.pretrain import Stage1Module, compose_config, run_pretrain
 
 @dataclass
 class DemoSettings:
-    train_logs: int = 8
-    test_logs: int = 2
-    frames: int = 60
+    train_logs: int = 3
+    test_logs: int = 1
+    frames: int = 40
     render_size: tuple = (256, 144)  # (W, H) of the rendered 16:9 camera images
     # (H, W) the model sees. 32x64 (2x4 tokens per camera and tubelet) keeps a CPU step near
     # 50 ms; at 64x128 the tiny model needs ~4x the time for the same held-out ADE.
     image_size: tuple = (32, 64)
-    stage1_steps: int = 400
-    stage2_steps: int = 2500
+    stage1_steps: int = 200
+    stage2_steps: int = 1200
     batch_size: int = 8
-    mlp_steps: int = 1000
+    mlp_steps: int = 600
 
     @classmethod
     def quick(cls) -> DemoSettings:
