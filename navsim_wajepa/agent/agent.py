@@ -20,7 +20,7 @@ from torch import Tensor
 
 from ..data.cameras import decode_jpeg_payload
 from ..devkit import AbstractAgent, AgentInput, SensorConfig, Trajectory, TrajectorySampling
-from ..model.checkpoint import CheckpointError, load_vjepa2_encoder
+from ..model.checkpoint import CheckpointError, check_state_dict, load_checkpoint_file, load_vjepa2_encoder
 from ..model.wajepa import WAJEPA
 from ..train.optim import build_optimizer
 from .callbacks import EMATargetCallback, LossTermsCallback
@@ -34,32 +34,11 @@ logger = logging.getLogger(__name__)
 TARGET_ENCODER_PREFIX = "model.target_encoder."
 
 
-def _torch_load(path: str) -> Any:
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except TypeError:  # torch < 1.13 has no weights_only
-        return torch.load(path, map_location="cpu")
-    except FileNotFoundError:
-        raise
-    except Exception as exc:
-        raise CheckpointError(f"cannot read checkpoint {path}: {exc}") from exc
-
-
 def strict_load(module: torch.nn.Module, state: Dict[str, Tensor], what: str,
                 allow_missing: Sequence[str] = ()) -> None:
     """Load ``state`` into ``module``; any missing (beyond the ``allow_missing`` prefixes),
     unexpected or mis-shaped key is an error that lists them all."""
-    own = module.state_dict()
-    missing = [k for k in own if k not in state and not any(k.startswith(p) for p in allow_missing)]
-    unexpected = [k for k in state if k not in own]
-    mismatched = [f"{k}: checkpoint {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"
-                  for k in state if k in own and tuple(state[k].shape) != tuple(own[k].shape)]
-    if missing or unexpected or mismatched:
-        parts = [f"{what} does not match the model:"]
-        for label, keys in (("missing", missing), ("unexpected", unexpected), ("mis-shaped", mismatched)):
-            if keys:
-                parts.append(f"  {label} ({len(keys)}): " + ", ".join(keys[:20]) + (" ..." if len(keys) > 20 else ""))
-        raise CheckpointError("\n".join(parts))
+    check_state_dict(state, module, what, allow_missing=allow_missing)
     module.load_state_dict(state, strict=False)
 
 
@@ -112,7 +91,7 @@ class WAJEPAAgent(AbstractAgent):
         The target encoder's keys are dropped by name; everything else must match exactly."""
         if self._checkpoint_path is None:
             raise ValueError("WAJEPAAgent.initialize() needs agent.checkpoint_path (a Lightning .ckpt of this agent)")
-        ckpt = _torch_load(self._checkpoint_path)
+        ckpt = load_checkpoint_file(self._checkpoint_path)
         state = ckpt.get("state_dict", ckpt) if isinstance(ckpt, dict) else None
         if not isinstance(state, dict):
             raise CheckpointError(f"{self._checkpoint_path}: expected a Lightning checkpoint with a 'state_dict'")
@@ -246,7 +225,7 @@ def load_stage1_into(model: WAJEPA, path: str) -> None:
     Everything Stage 1 trained must match (encoder, target encoder, mask token, predictor
     context and future streams); only the Stage-2 action stream is new and stays at its
     initialisation."""
-    ckpt = _torch_load(path)
+    ckpt = load_checkpoint_file(path)
     state = ckpt.get("state_dict", ckpt) if isinstance(ckpt, dict) else None
     if not isinstance(state, dict):
         raise CheckpointError(f"{path}: expected a Lightning checkpoint with a 'state_dict'")

@@ -8,8 +8,6 @@
 
 from __future__ import annotations
 
-from typing import Dict, List, Optional
-
 import torch
 from torch import Tensor, nn
 
@@ -53,8 +51,3 @@ def train_ego_mlp(ego_states: Tensor, trajectories: Tensor, steps: int = 500, lr
         loss.backward()
         opt.step()
     return model.eval()
-
-
-def stack_batches(batches: List[Dict[str, Tensor]], key: str, device: Optional[torch.device] = None) -> Tensor:
-    out = torch.cat([b[key] for b in batches])
-    return out.to(device) if device is not None else out

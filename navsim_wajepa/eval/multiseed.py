@@ -54,8 +54,8 @@ import torch
 
 from .. import devkit
 from ..devkit import AbstractAgent, SensorConfig, Trajectory
-from ..fileio import atomic_write_bytes
-from .stats import format_table, sidecar_path, summarize_score_csvs, write_text_atomically
+from ..fileio import atomic_write_bytes, atomic_write_text
+from .stats import format_table, sidecar_path, summarize_score_csvs
 
 logger = logging.getLogger(__name__)
 
@@ -164,13 +164,9 @@ def validate_submission(submission: Any, source: str) -> None:
                 )
 
 
-def _write_bytes_atomically(path: Path, payload: bytes) -> None:
-    atomic_write_bytes(path, payload)
-
-
 def write_submission(path: Path, submission: Dict[str, Any]) -> None:
     validate_submission(submission, str(path))
-    _write_bytes_atomically(Path(path), pickle.dumps(submission, protocol=pickle.HIGHEST_PROTOCOL))
+    atomic_write_bytes(Path(path), pickle.dumps(submission, protocol=pickle.HIGHEST_PROTOCOL))
 
 
 def read_submission(path: Path) -> Dict[str, Any]:
@@ -379,7 +375,7 @@ def load_partial(path: Path, seeds: Sequence[int], tokens: Iterable[str]) -> Dic
 
 def save_partial(path: Path, seeds: Sequence[int], poses_by_token: Dict[str, np.ndarray]) -> None:
     payload = {"seeds": [int(s) for s in seeds], "poses": dict(poses_by_token)}
-    _write_bytes_atomically(path, pickle.dumps(payload, protocol=pickle.HIGHEST_PROTOCOL))
+    atomic_write_bytes(path, pickle.dumps(payload, protocol=pickle.HIGHEST_PROTOCOL))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -469,7 +465,7 @@ def execute_plan(
 def write_seed_metadata(csv_path: Path, metadata: Dict[str, Any]) -> Path:
     """The ``<csv>.meta.json`` sidecar that ``eval.stats`` reads."""
     target = Path(sidecar_path(str(csv_path)))
-    write_text_atomically(str(target), json.dumps(metadata, indent=2, sort_keys=True) + "\n")
+    atomic_write_text(target, json.dumps(metadata, indent=2, sort_keys=True) + "\n")
     return target
 
 
@@ -477,8 +473,8 @@ def write_summary(out_dir: Path, main_csvs: Sequence[Path], off_csvs: Sequence[P
     """Seed statistics over the per-seed CSVs: ``<out>/summary.md`` and ``summary.json``; returns the md."""
     summary = summarize_score_csvs([str(p) for p in main_csvs], [str(p) for p in off_csvs])
     markdown = format_table(summary.stats_by_metric, "md", meta=summary.meta())
-    write_text_atomically(str(Path(out_dir) / f"{SUMMARY_STEM}.md"), markdown)
-    write_text_atomically(
+    atomic_write_text(Path(out_dir) / f"{SUMMARY_STEM}.md", markdown)
+    atomic_write_text(
         str(Path(out_dir) / f"{SUMMARY_STEM}.json"), format_table(summary.stats_by_metric, "json", meta=summary.meta())
     )
     return markdown
@@ -730,7 +726,7 @@ def compute_trajectories_with_devkit(
     for seed, submission in submissions.items():
         write_submission(seed_dir(out_dir, seed) / SUBMISSION_FILE, submission)
     if failures:
-        write_text_atomically(str(out_dir / FAILURES_FILE), json.dumps(failures, indent=2, sort_keys=True) + "\n")
+        atomic_write_text(out_dir / FAILURES_FILE, json.dumps(failures, indent=2, sort_keys=True) + "\n")
         logger.warning("%d token(s) failed and are left out of the submissions: %s", len(failures), out_dir / FAILURES_FILE)
     if partial_path.is_file():
         partial_path.unlink()

@@ -578,11 +578,6 @@ def format_table(
     raise ValueError(f"format_table: fmt must be 'md', 'csv' or 'json', got {fmt!r}")
 
 
-def write_text_atomically(path: str, text: str) -> None:
-    """Write to a temporary file in the same folder, then rename: never a half-written file."""
-    atomic_write_text(path, text)
-
-
 # --------------------------------------------------------------------------------------
 # CLI
 # --------------------------------------------------------------------------------------
@@ -625,7 +620,7 @@ def stats_cli(argv: List[str]) -> int:
             print(f"wajepa stats: warning: {path}: {failed} scenario(s) failed (valid=False)", file=sys.stderr)
     text = format_table(summary.stats_by_metric, args.format, decimals=args.decimals, meta=summary.meta())
     if args.out:
-        write_text_atomically(args.out, text)
+        atomic_write_text(args.out, text)
     else:
         sys.stdout.write(text)
     return 0

@@ -28,7 +28,7 @@ import inspect
 import json
 import os
 import re
-from typing import Dict, List, Mapping, Optional, Tuple
+from typing import Dict, List, Mapping, Optional, Sequence, Tuple
 
 import torch
 from torch import nn
@@ -45,7 +45,7 @@ class CheckpointError(ValueError):
     """A checkpoint that cannot be loaded: unreadable file, unknown layout, or key / shape mismatch."""
 
 
-def _torch_load(path: str) -> object:
+def load_checkpoint_file(path: str) -> object:
     """torch.load on CPU, weights_only=True where supported, memory-mapped where possible (a released .pt is
     ~5 GB of which the encoder is ~1.2 GB)."""
     parameters = inspect.signature(torch.load).parameters
@@ -90,7 +90,7 @@ def _load_hf_directory(directory: str) -> Dict[str, torch.Tensor]:
             state.update(_load_safetensors(os.path.join(directory, shard)))
         return state
     if os.path.isfile(legacy):
-        loaded = _torch_load(legacy)
+        loaded = load_checkpoint_file(legacy)
         if not isinstance(loaded, dict):
             raise CheckpointError(f"{legacy!r}: expected a state dict, got {type(loaded).__name__}")
         return loaded
@@ -151,10 +151,12 @@ def convert_hf_state_dict(state: Mapping[str, torch.Tensor]) -> Dict[str, torch.
     return renamed
 
 
-def check_state_dict(state: Mapping[str, torch.Tensor], model: nn.Module, source: str = "checkpoint") -> None:
-    """Raise CheckpointError listing every missing, unexpected and mis-shaped key of ``state`` for ``model``."""
+def check_state_dict(state: Mapping[str, torch.Tensor], model: nn.Module, source: str = "checkpoint",
+                     allow_missing: Sequence[str] = ()) -> None:
+    """Raise CheckpointError listing every missing (beyond the ``allow_missing`` prefixes),
+    unexpected and mis-shaped key of ``state`` for ``model``."""
     expected = model.state_dict()
-    missing = sorted(set(expected) - set(state))
+    missing = sorted(k for k in set(expected) - set(state) if not any(k.startswith(p) for p in allow_missing))
     unexpected = sorted(set(state) - set(expected))
     misshaped = []
     for name in sorted(set(state) & set(expected)):
@@ -164,7 +166,7 @@ def check_state_dict(state: Mapping[str, torch.Tensor], model: nn.Module, source
         elif tuple(value.shape) != wanted:
             misshaped.append(f"{name}: checkpoint {tuple(value.shape)} vs model {wanted}")
     if missing or unexpected or misshaped:
-        lines: List[str] = [f"{source} does not match the encoder:"]
+        lines: List[str] = [f"{source} does not match the {type(model).__name__}:"]
         for title, items in (("missing", missing), ("unexpected", unexpected), ("mis-shaped", misshaped)):
             if items:
                 lines.append(f"  {title} ({len(items)}): " + ", ".join(items))
@@ -181,7 +183,7 @@ def read_vjepa2_encoder_state(path: str, key: str = "encoder") -> Dict[str, torc
     elif path.endswith(".safetensors"):
         loaded = _load_safetensors(path)
     else:
-        loaded = _torch_load(path)
+        loaded = load_checkpoint_file(path)
     if not isinstance(loaded, dict):
         raise CheckpointError(f"{path!r}: expected a dict, got {type(loaded).__name__}")
 

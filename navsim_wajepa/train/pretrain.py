@@ -26,7 +26,7 @@ from torch.utils.data import DataLoader, Sampler, Subset
 
 from ..agent.callbacks import EMATargetCallback
 from ..data.openscene import ClipDataset, ClipIndex
-from ..model.checkpoint import load_vjepa2_encoder
+from ..model.checkpoint import load_checkpoint_file, load_vjepa2_encoder
 from ..model.masking import MaskingConfig
 from ..model.wajepa import WAJEPA, WAJEPAConfig
 from .optim import build_optimizer
@@ -105,7 +105,7 @@ class Stage1Module(pl.LightningModule):
     @staticmethod
     def load_model(path: str) -> WAJEPA:
         """The Stage-1 ``WAJEPA`` of a ``wajepa pretrain`` checkpoint, in eval mode."""
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        ckpt = load_checkpoint_file(path)
         if "wajepa_model_config" not in ckpt:
             raise ValueError(f"{path} is not a `wajepa pretrain` checkpoint (no 'wajepa_model_config')")
         model = WAJEPA(WAJEPAConfig(**ckpt["wajepa_model_config"]), build_target_encoder=True)
