@@ -190,6 +190,26 @@ def test_sample_trajectories_treats_seeds_as_a_batch_axis(logs):
     assert not torch.allclose(ten[:, 0], ten[:, 1])
 
 
+def test_blind_agent_plans_the_same_whatever_its_cameras_show(logs):
+    import copy
+    import dataclasses
+
+    agent = WAJEPAAgent(SAMPLING, tiny_agent_config(blind=True))
+    with torch.no_grad():  # move away from the adaLN-Zero start, whose output ignores every input
+        for p in agent.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    agent_input = logs.get_agent_input_from_token(logs.tokens[1])
+    other = copy.copy(agent_input)
+    other.cameras = [dataclasses.replace(cams, **{name: dataclasses.replace(getattr(cams, name), image=255 - getattr(cams, name).image)
+                                                   for name in agent.config.cameras})
+                     for cams in agent_input.cameras]
+    a, b = agent.compute_trajectory(agent_input).poses, agent.compute_trajectory(other).poses
+    np.testing.assert_array_equal(a, b)
+    seeing = WAJEPAAgent(SAMPLING, tiny_agent_config(blind=False))
+    seeing.load_state_dict(agent.state_dict())
+    assert not np.allclose(seeing.compute_trajectory(agent_input).poses, seeing.compute_trajectory(other).poses)
+
+
 def test_agent_composes_from_the_shipped_yaml_and_instantiates_like_navsim(tmp_path):
     from hydra import compose, initialize_config_dir
     from hydra.utils import instantiate
@@ -206,6 +226,7 @@ def test_agent_composes_from_the_shipped_yaml_and_instantiates_like_navsim(tmp_p
     agent = instantiate(cfg.agent)
     assert isinstance(agent, WAJEPAAgent)
     assert agent.config.future_objective == "flow" and agent.config.num_sampling_steps == 4
+    assert agent.config.causal_context is False and agent.config.blind is False  # the paper's full joint attention
     assert agent.config.lr_encoder == 1e-5 and agent.config.lr_predictor == 1.5e-4
     assert agent._trajectory_sampling.num_poses == 8
 
@@ -215,6 +236,8 @@ def test_agent_composes_from_the_shipped_yaml_and_instantiates_like_navsim(tmp_p
     ("wa_jepa_agent_action_only", "stage2_design", "cascaded"),
     ("wa_jepa_agent_joint_no_future", "future_objective", "none"),
     ("wa_jepa_agent_tiny", "encoder_arch", "vit_tiny"),
+    ("wa_jepa_agent_causal", "causal_context", True),
+    ("wa_jepa_agent_blind", "blind", True),
     ("wa_jepa_agent_encoder_mae", "encoder_family", "mae"),
     ("wa_jepa_agent_encoder_siglip2", "encoder_family", "siglip2"),
     ("wa_jepa_agent_encoder_dinov3", "encoder_family", "dinov3"),

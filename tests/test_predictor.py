@@ -54,30 +54,56 @@ def test_zero_init_makes_the_first_forward_output_the_heads_zero_state():
     assert bool((out.future == 0).all()) and bool((out.action == 0).all())
 
 
-@pytest.mark.parametrize("causal", [True, False])
-def test_causal_context_is_untouched_by_future_and_action_tokens_but_full_joint_is_not(causal):
-    cfg = tiny(causal_context=causal)
+def _context_kv(model, x):
+    with torch.no_grad():
+        kv = model(**x, return_context_kv=True).context_cache
+    return list(zip(kv.keys, kv.values))
+
+
+def _same(a, b):
+    return [torch.allclose(ka, kb) and torch.allclose(va, vb) for (ka, va), (kb, vb) in zip(a, b)]
+
+
+def test_causal_context_is_untouched_by_time_future_and_action_tokens():
+    cfg = tiny(causal_context=True)
     model = randomized(cfg)
     base = inputs(cfg)
     perturbed = dict(base, z_t=base["z_t"] + 1.0, y_t=base["y_t"] - 1.0, future_cond=base["future_cond"] * 2,
                      history_actions=base["history_actions"] + 1.0, t=base["t"] * 0.5)
+    assert all(_same(_context_kv(model, base), _context_kv(model, perturbed)))
     with torch.no_grad():
-        a = model(**base, return_context_kv=True)
-        b = model(**perturbed, return_context_kv=True)
-    # Layer 0 keys come straight from the context tokens; deeper layers show the attention rule.
-    torch.testing.assert_close(a.context_cache.keys[0], b.context_cache.keys[0])
-    deeper_same = [torch.allclose(ka, kb) and torch.allclose(va, vb) for ka, kb, va, vb in zip(
-        a.context_cache.keys[1:], b.context_cache.keys[1:], a.context_cache.values[1:], b.context_cache.values[1:])]
-    assert all(deeper_same) if causal else not any(deeper_same)
-    assert a.context_cache.reusable is causal
-    # The scene stream does see the action tokens in the forward pass (sg blocks only gradients).
+        assert model(**base, return_context_kv=True).context_cache.reusable
+        # The scene stream does see the action tokens in the forward pass (sg blocks only gradients).
+        assert not torch.allclose(model(**base).future, model(**dict(base, y_t=base["y_t"] + 1.0)).future)
+
+
+def test_full_joint_context_is_a_modulated_stream_that_attends_to_future_and_action_tokens():
+    """The paper's MMDiT design: the context stream is modulated by t (its first keys already move with t)
+    and attends jointly (deeper keys move with the future and action tokens)."""
+    cfg = tiny(causal_context=False)
+    model = randomized(cfg)
+    assert all(hasattr(block.context, "adaLN_modulation") for block in model.blocks)
+    base = inputs(cfg)
+    by_time = _same(_context_kv(model, base), _context_kv(model, dict(base, t=base["t"] * 0.5)))
+    assert not any(by_time)
+    by_tokens = _same(_context_kv(model, base), _context_kv(model, dict(base, z_t=base["z_t"] + 1.0, y_t=base["y_t"] - 1.0)))
+    assert by_tokens[0] and not any(by_tokens[1:])
     with torch.no_grad():
-        c = model(**dict(base, y_t=base["y_t"] + 1.0))
-    assert not torch.allclose(a.future, c.future)
+        assert not model(**base, return_context_kv=True).context_cache.reusable
+        assert not torch.allclose(model(**base).future, model(**dict(base, y_t=base["y_t"] + 1.0)).future)
+
+
+def test_zero_initialised_full_joint_context_stream_starts_as_the_identity():
+    cfg = tiny(causal_context=False)
+    torch.manual_seed(0)
+    model = JointPredictor(cfg)
+    for block in model.blocks:
+        last = block.context.adaLN_modulation[-1]
+        assert bool((last.weight == 0).all()) and bool((last.bias == 0).all())
 
 
 def test_cached_forward_equals_uncached_forward():
-    cfg = tiny()
+    cfg = tiny(causal_context=True)
     model = randomized(cfg)
     x = inputs(cfg)
     with torch.no_grad():
@@ -91,7 +117,7 @@ def test_cached_forward_equals_uncached_forward():
 def test_cache_expanded_for_seeds_equals_running_each_seed_separately():
     # float64: batch 6 and batch 1 use different matmul blockings; in float32 the rounding
     # differences of these large random weights reach 1e-3, in float64 they stay below 1e-10.
-    cfg = tiny()
+    cfg = tiny(causal_context=True)
     model = randomized(cfg).double()
     scenes = {k: v.double() for k, v in inputs(cfg, batch=2).items()}
     seeds = 3
@@ -152,7 +178,7 @@ def test_scene_loss_does_not_reach_action_stream(causal):
 
 
 def test_action_only_predictor_has_no_future_tokens_and_runs():
-    cfg = tiny(future_stream=False)
+    cfg = tiny(future_stream=False, causal_context=True)
     model = randomized(cfg)
     assert not any(".future." in n or n.startswith("future") for n, _ in model.named_parameters())
     x = inputs(cfg)
@@ -193,8 +219,9 @@ def test_bf16_autocast_forward_and_backward_run():
     assert model.blocks[0].context.qkv.weight.grad is not None
 
 
-def test_paper_default_shapes_on_the_meta_device():
-    cfg = PredictorConfig(action_stream=True)  # 4 cameras, T'h 2, T'f 4, 16 x 32, D 1024
+@pytest.mark.parametrize("causal", [False, True])
+def test_paper_default_shapes_on_the_meta_device(causal):
+    cfg = PredictorConfig(action_stream=True, causal_context=causal)  # 4 cameras, T'h 2, T'f 4, 16 x 32, D 1024
     assert (cfg.num_context_tokens, cfg.num_future_tokens, cfg.num_action_tokens) == (4096, 8192, 10)
     with torch.device("meta"):
         model = JointPredictor(cfg)
@@ -202,13 +229,16 @@ def test_paper_default_shapes_on_the_meta_device():
         out = model(torch.empty(b, 4096, 1024), torch.empty(b), future_cond=torch.empty(b, 8192, 1024),
                     z_t=torch.empty(b, 8192, 1024), y_t=torch.empty(b, 8, 3), history_actions=torch.empty(b, 4, 3),
                     ego_state=torch.empty(b, 8))
-        cache = model.encode_context(torch.empty(b, 4096, 1024)).expand_seeds(10)
-        seeds = model(None, torch.empty(b * 10), future_cond=torch.empty(b * 10, 8192, 1024),
-                      z_t=torch.empty(b * 10, 8192, 1024), y_t=torch.empty(b * 10, 8, 3),
-                      history_actions=torch.empty(b * 10, 4, 3), ego_state=torch.empty(b * 10, 8), context_cache=cache)
+        if causal:
+            cache = model.encode_context(torch.empty(b, 4096, 1024)).expand_seeds(10)
+            seeds = model(None, torch.empty(b * 10), future_cond=torch.empty(b * 10, 8192, 1024),
+                          z_t=torch.empty(b * 10, 8192, 1024), y_t=torch.empty(b * 10, 8, 3),
+                          history_actions=torch.empty(b * 10, 4, 3), ego_state=torch.empty(b * 10, 8),
+                          context_cache=cache)
+            assert seeds.action.shape == (20, 8, 3)
+            assert cache.keys[0].shape == (2, 12, 4096, 64) and len(cache.keys) == 12
     assert out.future.shape == (2, 8192, 1024) and out.action.shape == (2, 8, 3)
-    assert seeds.action.shape == (20, 8, 3)
-    assert cache.keys[0].shape == (2, 12, 4096, 64) and len(cache.keys) == 12
-    # Three streams x 12 blocks of width 768 plus embeddings and heads.
+    # Three streams x 12 blocks of width 768 plus embeddings and heads (the modulated context stream
+    # of full joint attention adds 12 adaLN projections of 768 x 4608, less the last block's MLP).
     n_params = sum(p.numel() for p in model.parameters())
-    assert 330e6 < n_params < 350e6, n_params
+    assert (330e6 < n_params < 350e6) if causal else (365e6 < n_params < 385e6), n_params

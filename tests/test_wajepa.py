@@ -132,8 +132,9 @@ def test_action_loss_reaches_scene_streams_and_encoder():
     assert any(p.grad is not None and torch.count_nonzero(p.grad) > 0 for p in model.encoder.backbone.parameters())
 
 
-def test_seed_alone_equals_seed_inside_a_batch_of_ten():
-    model = WAJEPA(tiny_config(), build_target_encoder=False).double().eval()
+@pytest.mark.parametrize("causal", [False, True])
+def test_seed_alone_equals_seed_inside_a_batch_of_ten(causal):
+    model = WAJEPA(tiny_config(causal_context=causal), build_target_encoder=False).double().eval()
     with torch.no_grad():  # leave the adaLN-Zero initialisation, whose x-prediction is constant
         for p in model.parameters():
             p.add_(0.05 * torch.randn_like(p))
@@ -150,10 +151,11 @@ def test_seed_alone_equals_seed_inside_a_batch_of_ten():
     torch.testing.assert_close(flipped.flip(0)[:, 0], ten[:, 7], rtol=1e-9, atol=1e-9)
 
 
-@pytest.mark.parametrize("design,objective", [("joint", "regression"), ("joint", "none"),
-                                              ("cascaded", "flow"), ("cascaded", "none")])
-def test_every_stage2_ablation_trains_and_samples(design, objective):
-    model = WAJEPA(tiny_config(stage2_design=design, future_objective=objective))
+@pytest.mark.parametrize("design,objective,causal", [("joint", "flow", True), ("joint", "regression", False),
+                                                     ("joint", "none", False), ("cascaded", "flow", False),
+                                                     ("cascaded", "none", False), ("cascaded", "flow", True)])
+def test_every_stage2_ablation_trains_and_samples(design, objective, causal):
+    model = WAJEPA(tiny_config(stage2_design=design, future_objective=objective, causal_context=causal))
     x = clips()
     actions, hist, ego = stage2_inputs()
     z = model.encode_context(x[:, :, :4])
@@ -207,3 +209,26 @@ def test_config_rejects_unknown_ablation_values():
         tiny_config(stage2_design="parallel")
     with pytest.raises(ValueError, match="even"):
         dataclasses.replace(tiny_config(), history_frames=3)
+
+
+def test_causal_sampling_reuses_one_context_cache_for_every_step_and_seed(monkeypatch):
+    model = WAJEPA(tiny_config(causal_context=True), build_target_encoder=False).eval()
+    calls = []
+    original = model.predictor.encode_context
+    monkeypatch.setattr(model.predictor, "encode_context", lambda ctx: calls.append(ctx.shape[0]) or original(ctx))
+    z = model.encode_context(clips()[:, :, :4])
+    _, hist, ego = stage2_inputs()
+    model.sample_actions(z, hist, ego, list(range(10)))
+    assert calls == [2]  # once, for the 2 scenes: not per step (4) or per seed (10)
+
+
+def test_blind_model_gives_the_same_output_whatever_the_images():
+    model = WAJEPA(tiny_config(blind=True), build_target_encoder=False).eval()
+    _, hist, ego = stage2_inputs()
+    a = model.sample_actions(model.encode_context(clips(seed=1)[:, :, :4]), hist, ego, [0, 1])["actions"]
+    b = model.sample_actions(model.encode_context(clips(seed=2)[:, :, :4]), hist, ego, [0, 1])["actions"]
+    torch.testing.assert_close(a, b, rtol=0, atol=0)
+    seeing = WAJEPA(tiny_config(blind=False), build_target_encoder=False).eval()
+    seeing.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        assert not torch.allclose(seeing.encode_context(clips(seed=1)[:, :, :4]), seeing.encode_context(clips(seed=2)[:, :, :4]))

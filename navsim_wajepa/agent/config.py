@@ -24,6 +24,7 @@ class WAJEPAAgentConfig:
     encoder_arch: str = "vit_large"
     encoder_overrides: Dict[str, Any] = field(default_factory=dict)
     activation_checkpointing: bool = True
+    blind: bool = False  # study control: constant grey images at training and test (ego state + history only)
     cameras: Tuple[str, ...] = ("cam_l0", "cam_f0", "cam_r0", "cam_b0")
     history_frames: int = 4
     future_frames: int = 8
@@ -32,7 +33,7 @@ class WAJEPAAgentConfig:
     predictor_depth: int = 12
     predictor_heads: int = 12
     predictor_mlp_ratio: float = 4.0
-    causal_context: bool = True
+    causal_context: bool = False  # False: full joint attention (paper); True: causal context with K/V cache (speed variant)
     future_objective: str = "flow"  # flow | regression | none
     stage2_design: str = "joint"  # joint | cascaded
     time_sampling: str = "logit_normal"
@@ -92,6 +93,7 @@ class WAJEPAAgentConfig:
             # weights themselves are loaded only when training starts from it).
             encoder_config_path=self.encoder_checkpoint if self.encoder_family != "vjepa2" else None,
             activation_checkpointing=self.activation_checkpointing,
+            blind=self.blind,
             num_cameras=len(self.cameras),
             history_frames=self.history_frames,
             future_frames=self.future_frames,

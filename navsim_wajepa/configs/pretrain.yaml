@@ -23,7 +23,8 @@ model:
   predictor_width: 768
   predictor_depth: 12
   predictor_heads: 12
-  causal_context: true
+  causal_context: false          # full joint attention (paper); true: causal context (must match Stage 2)
+  blind: false                   # study control: constant grey images (no visual information)
   future_objective: flow         # flow | regression
   time_sampling: logit_normal
   time_mean: 0.0

@@ -3,8 +3,10 @@
 Three token streams share every block's attention but each has its own weights (MMDiT, Esser et
 al. 2024): per-stream normalisation/modulation, fused qkv, output projection and MLP.
 
-- ``context``: the history scene tokens Z_ctx (encoder width -> ``scene_projector``). Plain
-  pre-norm transformer stream, **not modulated by t** (so its keys/values can be cached).
+- ``context``: the history scene tokens Z_ctx (encoder width -> ``scene_projector``). With full
+  joint attention (the paper's design, default) it is an MMDiT stream like the others: adaLN-Zero
+  modulated by the flow time t, attending jointly. With the causal context (speed variant) it is a
+  plain pre-norm transformer stream, **not modulated by t**, so that its keys/values can be cached.
 - ``future``: the future scene tokens, input ``Linear(z_t) + scene_projector(Z_cond) + pos``,
   adaLN-Zero modulated by the flow time t; output head -> clean latents (x-prediction).
 - ``action`` (Stage 2): T_act = Concat[F_n(Y~_t) (K tokens), F_h(Y_1:H) (1 token), F_s(s)
@@ -12,15 +14,18 @@ al. 2024): per-stream normalisation/modulation, fused qkv, output projection and
 
 Attention rules, one ``scaled_dot_product_attention`` per query stream and no attention masks:
 
-- causal context (default): context queries see only context keys; future queries see
+- full joint (default, ``causal_context=False``; paper: "joint self-attention between context
+  scene tokens and future scene tokens"): context and future queries see
   [context, future, sg(action)]; action queries see [context, future, action] with gradients.
+  The context stream depends on t, the future and the actions, so nothing can be cached: every
+  sampling step and seed runs all three streams.
+- causal context (``causal_context=True``, speed variant): context queries see only context keys;
+  future queries see [context, future, sg(action)]; action queries see [context, future, action].
   Then the context stream does not depend on t, the future or the actions: :meth:`encode_context`
   computes its per-layer keys/values once per scene (:class:`ContextCache`), reused over all
   sampling steps and seeds.
-- full joint (``causal_context=False``, ablation): context queries also see
-  [context, future, sg(action)] (still unmodulated by t); no cache is possible.
 
-Stop-gradient (paper, sg(T_act)): scene-stream queries (future, and context in full-joint mode)
+Stop-gradient (paper, sg(T_act)): scene-stream queries (future and, in full joint mode, context)
 see the action keys/values with their gradient blocked, so a loss on the future output gives
 exactly zero gradient to every action-stream parameter.
 
@@ -61,7 +66,7 @@ class PredictorConfig:
     num_cameras: int = 4
     context_grid: Tuple[int, int, int] = (2, 16, 32)  # (T'h, H', W')
     future_grid: Tuple[int, int, int] = (4, 16, 32)  # (T'f, H', W')
-    causal_context: bool = True
+    causal_context: bool = False  # False: full joint attention (paper); True: causal context with K/V cache
     action_stream: bool = False
     future_stream: bool = True  # False: action-only ablation, no future scene tokens at all
     noisy_future_input: bool = True  # False: regression ablation, no z_t input layer is built
@@ -252,28 +257,40 @@ class ContextStreamBlock(nn.Module):
 
 
 class ModulatedStreamBlock(nn.Module):
-    """Future- or action-stream weights of one joint block: adaLN-Zero (shift/scale/gate for the
-    attention and MLP branches, from the time embedding), fused qkv, output projection, MLP."""
+    """One stream's weights in one joint block, adaLN-Zero modulated by the time embedding (the
+    future and action streams, and the context stream with full joint attention): shift/scale/gate
+    for the attention and MLP branches, fused qkv, output projection, MLP. ``pre_only`` (the
+    context stream's last block): only its keys/values are used, so only the attention input's
+    shift/scale exist (SD3's ``context_pre_only``)."""
 
-    def __init__(self, cfg: PredictorConfig):
+    def __init__(self, cfg: PredictorConfig, pre_only: bool = False):
         super().__init__()
         w = cfg.width
         self.num_heads = cfg.num_heads
+        self.pre_only = pre_only
         self.norm1 = nn.LayerNorm(w, elementwise_affine=False, eps=1e-6)
         self.qkv = nn.Linear(w, 3 * w)
         self.q_norm = HeadRMSNorm(cfg.head_dim) if cfg.qk_norm else nn.Identity()
         self.k_norm = HeadRMSNorm(cfg.head_dim) if cfg.qk_norm else nn.Identity()
-        self.proj = nn.Linear(w, w)
-        self.norm2 = nn.LayerNorm(w, elementwise_affine=False, eps=1e-6)
-        self.mlp = Mlp(w, int(w * cfg.mlp_ratio), w)
-        self.adaLN_modulation = nn.Sequential(nn.SiLU(), nn.Linear(w, 6 * w))
+        if not pre_only:
+            self.proj = nn.Linear(w, w)
+            self.norm2 = nn.LayerNorm(w, elementwise_affine=False, eps=1e-6)
+            self.mlp = Mlp(w, int(w * cfg.mlp_ratio), w)
+        self.adaLN_modulation = nn.Sequential(nn.SiLU(), nn.Linear(w, (2 if pre_only else 6) * w))
 
     def modulation(self, c: Tensor) -> Tuple[Tensor, ...]:
-        """(shift_msa, scale_msa, gate_msa, shift_mlp, scale_mlp, gate_mlp), each ``[B, W]``."""
-        return self.adaLN_modulation(c).chunk(6, dim=-1)
+        """(shift_msa, scale_msa, gate_msa, shift_mlp, scale_mlp, gate_mlp), each ``[B, W]``
+        (``pre_only``: (shift_msa, scale_msa))."""
+        return self.adaLN_modulation(c).chunk(2 if self.pre_only else 6, dim=-1)
 
-    def qkv_heads(self, x: Tensor, mod: Tuple[Tensor, ...]) -> Tuple[Tensor, Tensor, Tensor]:
+    def qkv_heads(self, x: Tensor, mod: Tuple[Tensor, ...]) -> Tuple[Optional[Tensor], Tensor, Tensor]:
+        """Queries (None for ``pre_only``), keys and values ``[B, h, N, d]``."""
         h = modulate(self.norm1(x), mod[0], mod[1])
+        if self.pre_only:  # skip the unused query third of the fused projection
+            w = self.qkv.weight.shape[1]
+            k, v = rearrange(F.linear(h, self.qkv.weight[w:], self.qkv.bias[w:]), "b n (two h d) -> two b h n d",
+                             two=2, h=self.num_heads)
+            return None, self.k_norm(k), v
         q, k, v = rearrange(self.qkv(h), "b n (three h d) -> three b h n d", three=3, h=self.num_heads)
         return self.q_norm(q), self.k_norm(k), v
 
@@ -283,11 +300,15 @@ class ModulatedStreamBlock(nn.Module):
 
 
 class JointBlock(nn.Module):
-    """One MMDiT block: per-stream weights (``context``, ``future``, ``action``), joint attention."""
+    """One MMDiT block: per-stream weights (``context``, ``future``, ``action``), joint attention.
+    The context stream is modulated by t with full joint attention and plain with the causal
+    context; in the last block only its keys/values are computed."""
 
     def __init__(self, cfg: PredictorConfig, last: bool):
         super().__init__()
-        self.context = ContextStreamBlock(cfg, pre_only=last)
+        self.causal_context = cfg.causal_context
+        self.context: nn.Module = (ContextStreamBlock(cfg, pre_only=last) if cfg.causal_context
+                                   else ModulatedStreamBlock(cfg, pre_only=last))
         self.future = ModulatedStreamBlock(cfg) if cfg.future_stream else None
         self.action = ModulatedStreamBlock(cfg) if cfg.action_stream else None
 
@@ -300,12 +321,13 @@ class JointBlock(nn.Module):
 
     def forward(self, c: Tensor, x_fut: Optional[Tensor], x_act: Optional[Tensor], ctx_k: Optional[Tensor] = None,
                 ctx_v: Optional[Tensor] = None, seeds_per_scene: int = 1, x_ctx: Optional[Tensor] = None):
-        """Joint step of the future/action streams. Causal mode: pass the context keys/values
-        ``ctx_k, ctx_v`` (from the cache). Full-joint mode: pass ``x_ctx``; the context queries
-        then attend to [context, future, sg(action)] too. Returns (x_ctx, x_fut, x_act, (k, v))."""
-        q_c = None
+        """Joint step of the streams. Causal mode: pass the context keys/values ``ctx_k, ctx_v``
+        (from the cache). Full-joint mode: pass ``x_ctx``; the modulated context queries then attend
+        to [context, future, sg(action)]. Returns (x_ctx, x_fut, x_act, (context k, context v))."""
+        q_c, mod_c = None, None
         if x_ctx is not None:
-            q_c, ctx_k, ctx_v = self.context.qkv_heads(x_ctx)
+            mod_c = self.context.modulation(c)
+            q_c, ctx_k, ctx_v = self.context.qkv_heads(x_ctx, mod_c)
         assert ctx_k is not None and ctx_v is not None
         k_parts, v_parts = [], []
         if self.future is not None:
@@ -326,7 +348,7 @@ class JointBlock(nn.Module):
         scene_keys, scene_values = stop_gradient_tail(keys, num_act), stop_gradient_tail(values, num_act)
 
         if q_c is not None:
-            x_ctx = self.context.finish(x_ctx, F.scaled_dot_product_attention(q_c, scene_keys, scene_values))
+            x_ctx = self.context.finish(x_ctx, F.scaled_dot_product_attention(q_c, scene_keys, scene_values), mod_c)
         elif x_ctx is not None:
             x_ctx = None  # last block in full-joint mode: the context output is never used
         if self.future is not None:
@@ -426,7 +448,8 @@ class JointPredictor(nn.Module):
 
     def initialize_weights(self) -> None:
         """DiT init: xavier-uniform linears with zero bias, N(0, 0.02) embeddings and time MLP,
-        zero adaLN modulation in the modulated streams and zero output heads."""
+        zero adaLN modulation in every modulated stream (so each modulated block starts as the
+        identity) and zero output heads."""
 
         def _basic_init(module: nn.Module) -> None:
             if isinstance(module, nn.Linear):
@@ -440,8 +463,8 @@ class JointPredictor(nn.Module):
         nn.init.normal_(self.time_embedder.mlp[0].weight, std=0.02)
         nn.init.normal_(self.time_embedder.mlp[2].weight, std=0.02)
         for block in self.blocks:
-            for stream in (block.future, block.action):
-                if stream is not None:
+            for stream in (block.context, block.future, block.action):
+                if isinstance(stream, ModulatedStreamBlock):
                     nn.init.zeros_(stream.adaLN_modulation[-1].weight)
                     nn.init.zeros_(stream.adaLN_modulation[-1].bias)
         heads = []

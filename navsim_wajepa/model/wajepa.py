@@ -55,6 +55,9 @@ class WAJEPAConfig:
     encoder_overrides: Dict[str, object] = field(default_factory=dict)  # e.g. {"embed_dim": 64} for tests
     encoder_config_path: Optional[str] = None  # image families: the HF checkpoint whose config.json defines the model
     activation_checkpointing: bool = False
+    # Study control, not a paper setting: every camera image is replaced by a constant grey before the
+    # encoder (training targets included), so the model sees only the ego state and history poses.
+    blind: bool = False
     num_cameras: int = 4
     history_frames: int = 4
     future_frames: int = 8
@@ -64,7 +67,7 @@ class WAJEPAConfig:
     predictor_depth: int = 12
     predictor_heads: int = 12
     predictor_mlp_ratio: float = 4.0
-    causal_context: bool = True
+    causal_context: bool = False  # False: full joint attention (paper); True: causal context with K/V cache (speed variant)
     # -- flow matching
     future_objective: str = "flow"  # flow | regression (ablation c, "Reg.") | none (joint, no future loss)
     time_sampling: str = "logit_normal"
@@ -291,9 +294,16 @@ class WAJEPA(nn.Module):
         if self.target_encoder is not None:
             self.target_encoder.load_state_dict(self.encoder.backbone.state_dict())
 
+    def _pixels(self, clips: Tensor) -> Tensor:
+        """The camera clips the encoder sees: as given, or (``blind``) a constant grey of the same shape."""
+        if not self.cfg.blind:
+            return clips
+        grey = 128 if clips.dtype == torch.uint8 else 128 / 255
+        return torch.full_like(clips, grey)
+
     def encode_context(self, history: Tensor) -> Tensor:
         """Eq. Z_ctx = E_theta(X_{1:H}): tokens ``[B, C * N_h, D]`` of the history clip."""
-        tokens = self.encoder(history)
+        tokens = self.encoder(self._pixels(history))
         return tokens.flatten(1, -2)
 
     @torch.no_grad()
@@ -304,7 +314,7 @@ class WAJEPA(nn.Module):
         if self.target_encoder is None:
             raise RuntimeError("this WAJEPA was built without a target encoder (inference only)")
         tokens = self.encoder(
-            future, time_offset=self.history_grid[0], backbone=self.target_encoder, add_embeddings=False
+            self._pixels(future), time_offset=self.history_grid[0], backbone=self.target_encoder, add_embeddings=False
         )
         return normalize_target(tokens.flatten(1, -2)).detach()
 
@@ -316,7 +326,7 @@ class WAJEPA(nn.Module):
         if masks is not None and masks.patch_rows.numel() > 0 and masks.keep.shape[-1] > 0:
             assert future is not None
             visible = self.encoder(
-                future.index_select(0, masks.patch_rows), keep=masks.keep, time_offset=self.history_grid[0]
+                self._pixels(future.index_select(0, masks.patch_rows)), keep=masks.keep, time_offset=self.history_grid[0]
             )
         return fill_and_scatter(self.mask_token, visible, masks)
 

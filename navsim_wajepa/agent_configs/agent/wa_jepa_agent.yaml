@@ -17,6 +17,7 @@ config:
   _convert_: 'all'
   encoder_arch: vit_large
   activation_checkpointing: true
+  blind: false                  # study control: true replaces every image by constant grey (wa_jepa_agent_blind)
   cameras: [cam_l0, cam_f0, cam_r0, cam_b0]
   history_frames: 4
   future_frames: 8
@@ -24,7 +25,7 @@ config:
   predictor_width: 768
   predictor_depth: 12
   predictor_heads: 12
-  causal_context: true
+  causal_context: false         # false: full joint attention, the paper's MMDiT (true: causal context, wa_jepa_agent_causal)
   future_objective: flow        # flow | regression | none   (ablation table c)
   stage2_design: joint          # joint | cascaded            (ablation table c)
   num_sampling_steps: 4
