@@ -16,6 +16,7 @@ from shapely.ops import unary_union  # noqa: E402
 
 from navsim_wajepa.data import maps, synthetic  # noqa: E402
 from navsim_wajepa.data.synthetic import LOCATION_CRS, NUPLAN_MAP_LOCATIONS, write_world  # noqa: E402
+from navsim_wajepa.vehicle import EGO_FRONT_OVERHANG, EGO_REAR_OVERHANG, EGO_WIDTH  # noqa: E402
 
 # layer -> columns nuPlan's map API reads (research/navsim_maps.md section 2)
 REQUIRED_COLUMNS = {
@@ -167,7 +168,7 @@ def _ego_footprint(f) -> Polygon:
     x, y = f["ego2global_translation"][:2]
     w, xq, yq, z = f["ego2global_rotation"]
     yaw = np.arctan2(2 * (w * z + xq * yq), 1 - 2 * (yq * yq + z * z))
-    front, rear, half = synthetic.EGO_FRONT_OVERHANG, synthetic.EGO_REAR_OVERHANG, synthetic.EGO_WIDTH / 2
+    front, rear, half = EGO_FRONT_OVERHANG, EGO_REAR_OVERHANG, EGO_WIDTH / 2
     corners = np.array([[front, half], [front, -half], [-rear, -half], [-rear, half]])
     c, s = np.cos(yaw), np.sin(yaw)
     return Polygon(corners @ np.array([[c, s], [-s, c]]) + (x, y))

@@ -71,6 +71,13 @@ from navsim_wajepa.data.synthetic_render import (
     simulate_lidar,
 )
 from navsim_wajepa.fileio import atomic_write_bytes
+from navsim_wajepa.vehicle import (
+    EGO_FRONT_OVERHANG,
+    EGO_HEIGHT,
+    EGO_LENGTH,
+    EGO_REAR_AXLE_TO_CENTER,
+    EGO_WIDTH,
+)
 
 __all__ = [
     "OPENSCENE_CAMERA_NAMES",
@@ -110,12 +117,6 @@ CROSSWALK_SETBACK = (0.3, 2.8)
 SPEED_LIMITS = (8.9, 11.2, 13.4, 15.6)  # 20, 25, 30, 35 mph
 LATERAL_ACCEL = 2.5  # comfortable lateral acceleration, sets curve and turn speeds
 TRAFFIC_LIGHT_STOP_LINE = 2  # nuPlan stop_polygon_type_fid of a traffic-light stop line
-
-# ego vehicle = nuPlan's Chrysler Pacifica parameters (rear-axle reference)
-EGO_LENGTH, EGO_WIDTH, EGO_HEIGHT = 5.176, 2.297, 1.777
-EGO_REAR_AXLE_TO_CENTER = 1.461
-EGO_FRONT_OVERHANG = EGO_REAR_AXLE_TO_CENTER + EGO_LENGTH / 2.0  # rear axle -> front bumper
-EGO_REAR_OVERHANG = EGO_LENGTH / 2.0 - EGO_REAR_AXLE_TO_CENTER
 
 
 def stable_token(*parts: object, length: int = 16) -> str:
