@@ -1,13 +1,19 @@
 """Atomic file writes: a temporary file in the destination folder, then ``os.replace``, so an
-interrupted write never leaves a half-written file under the final name."""
+interrupted write never leaves a half-written file under the final name; and pickles that
+numpy 1 and numpy 2 both load (``dump_portable_pickle`` / ``write_portable_pickle``)."""
 
 from __future__ import annotations
 
 import contextlib
+import io
+import operator
 import os
+import pickle
 import tempfile
 from pathlib import Path
-from typing import Iterator, Union
+from typing import Callable, Iterator, Union
+
+import numpy as np
 
 PathLike = Union[str, Path]
 
@@ -55,3 +61,66 @@ def atomic_write_bytes(path: PathLike, data: bytes) -> None:
 def atomic_write_text(path: PathLike, text: str) -> None:
     with atomic_path(path) as tmp:
         tmp.write_text(text)
+
+
+# --------------------------------------------------------------------------------------------
+# Pickles readable by numpy 1 and numpy 2
+# --------------------------------------------------------------------------------------------
+
+
+class _Call:
+    """Pickles as ``func(*args)``: lets a reduction nest one call inside another."""
+
+    def __init__(self, func: Callable, args: tuple):
+        self.func, self.args = func, args
+
+    def __reduce__(self):
+        return self.func, self.args
+
+
+class PortablePickler(pickle.Pickler):
+    """A pickler whose output names only ``numpy.array``, ``numpy.reshape``, ``numpy.dtype`` and
+    ``_operator.getitem`` for numpy data, never ``numpy._core`` (numpy 2) or ``numpy.core``
+    (numpy 1), so the file loads under both majors like a real OpenScene pickle does (NAVSIM
+    pins numpy 1.23.4; numpy 1 cannot import ``numpy._core.*``).
+
+    - array ``a`` -> ``numpy.reshape(numpy.array(a.ravel().tolist(), a.dtype.str), a.shape)``:
+      ``tolist`` gives Python scalars that convert back exactly for bool/int/uint/float/complex
+      dtypes, and the reshape restores 0-d and empty shapes such as (0, 7);
+    - numpy scalar ``x`` -> ``operator.getitem(<0-d array of x>, ())``, which gives back the
+      numpy scalar type itself (``numpy.bool`` is not a name under numpy 1.24-1.26);
+    - ``numpy.dtype`` -> ``numpy.dtype(d.str)``.
+    """
+
+    def reducer_override(self, obj):
+        if isinstance(obj, np.ndarray):
+            if obj.dtype.fields is not None or obj.dtype.kind in "VMm":
+                raise TypeError(f"dump_portable_pickle: arrays of dtype {obj.dtype} are not supported "
+                                "(expected bool, integer, float, complex, string or object arrays)")
+            values = np.asarray(obj).ravel().tolist()
+            if obj.dtype.kind == "O" and any(isinstance(v, (list, tuple, dict, set, np.ndarray)) for v in values):
+                # numpy.array would turn nested containers into extra dimensions
+                raise TypeError("dump_portable_pickle: object arrays must hold scalars (str, numbers, None), "
+                                "found a container element")
+            flat = _Call(np.array, (values, obj.dtype.str))
+            return np.reshape, (flat, tuple(int(d) for d in obj.shape))
+        if isinstance(obj, np.generic):
+            return operator.getitem, (np.asarray(obj), ())
+        if isinstance(obj, np.dtype):
+            if obj.fields is not None:
+                raise TypeError(f"dump_portable_pickle: structured dtype {obj} is not supported")
+            return np.dtype, (obj.str,)
+        return NotImplemented
+
+
+def dump_portable_pickle(obj: object) -> bytes:
+    """``pickle.dumps(obj)`` that numpy 1 and numpy 2 can both load (see ``PortablePickler``)."""
+    buffer = io.BytesIO()
+    PortablePickler(buffer, protocol=pickle.HIGHEST_PROTOCOL).dump(obj)
+    return buffer.getvalue()
+
+
+def write_portable_pickle(path, obj: object) -> None:
+    """Write ``dump_portable_pickle(obj)`` to ``path`` atomically (temporary name in the same
+    folder, then renamed)."""
+    atomic_write_bytes(path, dump_portable_pickle(obj))

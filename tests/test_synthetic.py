@@ -19,6 +19,7 @@ from navsim_wajepa.data.synthetic import (
     write_world,
 )
 from navsim_wajepa.data.synthetic_render import camera_rig, decode_pcd
+from navsim_wajepa.fileio import dump_portable_pickle
 
 FRAME_KEYS = {
     "token", "frame_idx", "timestamp", "log_name", "log_token", "scene_name", "scene_token", "map_location",
@@ -355,7 +356,7 @@ def test_portable_pickles_name_no_numpy_core_module_and_restore_value_dtype_and_
         "dtype": np.dtype("<f4"),
         "plain": [1, 2.0, "x", None, (3, 4)],
     }
-    data = synthetic.dump_portable_pickle(payload)
+    data = dump_portable_pickle(payload)
     _assert_numpy1_loadable(data, "payload")
     assert set(_pickle_globals(data)) <= {"numpy.array", "numpy.reshape", "numpy.dtype", "_operator.getitem"}
     loaded = pickle.loads(data)
@@ -367,7 +368,7 @@ def test_portable_pickles_name_no_numpy_core_module_and_restore_value_dtype_and_
         assert type(b) is type(a) and b == a
     assert loaded["dtype"] == np.dtype("<f4") and loaded["plain"] == payload["plain"]
     with pytest.raises(TypeError, match="object arrays"):
-        synthetic.dump_portable_pickle(np.array([[1], None], dtype=object))
+        dump_portable_pickle(np.array([[1], None], dtype=object))
 
 
 def test_every_pickle_of_the_world_is_loadable_by_numpy_1(world):

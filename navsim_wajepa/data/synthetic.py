@@ -27,9 +27,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import io
 import math
-import operator
 import os
 import pickle
 import shutil
@@ -70,7 +68,7 @@ from navsim_wajepa.data.synthetic_render import (
     lidar_rays,
     simulate_lidar,
 )
-from navsim_wajepa.fileio import atomic_write_bytes
+from navsim_wajepa.fileio import write_portable_pickle
 from navsim_wajepa.vehicle import (
     EGO_FRONT_OVERHANG,
     EGO_HEIGHT,
@@ -86,8 +84,6 @@ __all__ = [
     "write_world",
     "make_world_cli",
     "load_world_geometry",
-    "dump_portable_pickle",
-    "write_portable_pickle",
 ]
 
 NUPLAN_MAP_LOCATIONS: Tuple[str, ...] = ("sg-one-north", "us-ma-boston", "us-nv-las-vegas-strip", "us-pa-pittsburgh-hazelwood")
@@ -125,69 +121,6 @@ def stable_token(*parts: object, length: int = 16) -> str:
     while len(digest) < length:
         digest += hashlib.sha1(digest.encode("utf8")).hexdigest()
     return digest[:length]
-
-
-# --------------------------------------------------------------------------------------------
-# Pickles readable by numpy 1 and numpy 2
-# --------------------------------------------------------------------------------------------
-
-
-class _Call:
-    """Pickles as ``func(*args)``: lets a reduction nest one call inside another."""
-
-    def __init__(self, func: Callable, args: tuple):
-        self.func, self.args = func, args
-
-    def __reduce__(self):
-        return self.func, self.args
-
-
-class _PortablePickler(pickle.Pickler):
-    """A pickler whose output names only ``numpy.array``, ``numpy.reshape``, ``numpy.dtype`` and
-    ``_operator.getitem`` for numpy data, never ``numpy._core`` (numpy 2) or ``numpy.core``
-    (numpy 1), so the file loads under both majors like a real OpenScene pickle does (NAVSIM
-    pins numpy 1.23.4; numpy 1 cannot import ``numpy._core.*``).
-
-    - array ``a`` -> ``numpy.reshape(numpy.array(a.ravel().tolist(), a.dtype.str), a.shape)``:
-      ``tolist`` gives Python scalars that convert back exactly for bool/int/uint/float/complex
-      dtypes, and the reshape restores 0-d and empty shapes such as (0, 7);
-    - numpy scalar ``x`` -> ``operator.getitem(<0-d array of x>, ())``, which gives back the
-      numpy scalar type itself (``numpy.bool`` is not a name under numpy 1.24-1.26);
-    - ``numpy.dtype`` -> ``numpy.dtype(d.str)``.
-    """
-
-    def reducer_override(self, obj):
-        if isinstance(obj, np.ndarray):
-            if obj.dtype.fields is not None or obj.dtype.kind in "VMm":
-                raise TypeError(f"dump_portable_pickle: arrays of dtype {obj.dtype} are not supported "
-                                "(expected bool, integer, float, complex, string or object arrays)")
-            values = np.asarray(obj).ravel().tolist()
-            if obj.dtype.kind == "O" and any(isinstance(v, (list, tuple, dict, set, np.ndarray)) for v in values):
-                # numpy.array would turn nested containers into extra dimensions
-                raise TypeError("dump_portable_pickle: object arrays must hold scalars (str, numbers, None), "
-                                "found a container element")
-            flat = _Call(np.array, (values, obj.dtype.str))
-            return np.reshape, (flat, tuple(int(d) for d in obj.shape))
-        if isinstance(obj, np.generic):
-            return operator.getitem, (np.asarray(obj), ())
-        if isinstance(obj, np.dtype):
-            if obj.fields is not None:
-                raise TypeError(f"dump_portable_pickle: structured dtype {obj} is not supported")
-            return np.dtype, (obj.str,)
-        return NotImplemented
-
-
-def dump_portable_pickle(obj: object) -> bytes:
-    """``pickle.dumps(obj)`` that numpy 1 and numpy 2 can both load (see ``_PortablePickler``)."""
-    buffer = io.BytesIO()
-    _PortablePickler(buffer, protocol=pickle.HIGHEST_PROTOCOL).dump(obj)
-    return buffer.getvalue()
-
-
-def write_portable_pickle(path, obj: object) -> None:
-    """Write ``dump_portable_pickle(obj)`` to ``path`` atomically (temporary name in the same
-    folder, then renamed)."""
-    atomic_write_bytes(path, dump_portable_pickle(obj))
 
 
 def _wrap(angle):
