@@ -18,8 +18,8 @@ from navsim_wajepa.data.synthetic import (
     make_world_cli,
     write_world,
 )
-from navsim_wajepa.data.synthetic_render import camera_rig, decode_pcd
 from navsim_wajepa.fileio import dump_portable_pickle
+from navsim_wajepa.world.render import camera_rig, decode_pcd
 
 FRAME_KEYS = {
     "token", "frame_idx", "timestamp", "log_name", "log_token", "scene_name", "scene_token", "map_location",

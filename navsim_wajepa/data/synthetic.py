@@ -43,7 +43,15 @@ from shapely.affinity import translate
 from shapely.geometry import LineString, Point, Polygon
 from shapely.ops import unary_union
 
-from navsim_wajepa.data.synthetic_render import (
+from navsim_wajepa.fileio import write_portable_pickle
+from navsim_wajepa.vehicle import (
+    EGO_FRONT_OVERHANG,
+    EGO_HEIGHT,
+    EGO_LENGTH,
+    EGO_REAR_AXLE_TO_CENTER,
+    EGO_WIDTH,
+)
+from navsim_wajepa.world.render import (
     BOX_PLAIN,
     BOX_VEHICLE,
     LIDAR_TO_EGO_TRANSLATION,
@@ -67,14 +75,6 @@ from navsim_wajepa.data.synthetic_render import (
     encode_pcd,
     lidar_rays,
     simulate_lidar,
-)
-from navsim_wajepa.fileio import write_portable_pickle
-from navsim_wajepa.vehicle import (
-    EGO_FRONT_OVERHANG,
-    EGO_HEIGHT,
-    EGO_LENGTH,
-    EGO_REAR_AXLE_TO_CENTER,
-    EGO_WIDTH,
 )
 
 __all__ = [

@@ -1,0 +1,1 @@
+"""The synthetic driving world (moving here from ``navsim_wajepa/data/``)."""
