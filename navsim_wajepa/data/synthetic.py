@@ -51,6 +51,20 @@ from navsim_wajepa.vehicle import (
     EGO_REAR_AXLE_TO_CENTER,
     EGO_WIDTH,
 )
+from navsim_wajepa.world.geometry import (
+    as_polygon,
+    box_clearance,
+    bump_kappa,
+    connector_curve,
+    cumulative_length,
+    direction_vector,
+    headings_of,
+    integrate_curvature,
+    offset_polyline,
+    polygon_between,
+    polyline_length,
+    wrap_angle,
+)
 from navsim_wajepa.world.render import (
     BOX_PLAIN,
     BOX_VEHICLE,
@@ -69,8 +83,6 @@ from navsim_wajepa.world.render import (
     PaintLine,
     PaintPolygon,
     WorldRenderer,
-    _cumulative_length,
-    _polyline_length,
     camera_rig,
     encode_pcd,
     lidar_rays,
@@ -106,7 +118,6 @@ MAX_LOGS_PER_SPLIT = 1000
 LANE_WIDTH = 3.6
 SIDEWALK_GAP, SIDEWALK_WIDTH = 0.5, 2.5
 CORRIDOR_EXTRA = SIDEWALK_GAP + SIDEWALK_WIDTH + 1.5  # half-width beyond the lanes kept free of other roads
-TURN_RAMP = 0.3  # clothoid-like ramps of junction turns (fraction of the turn)
 JUNCTION_MARGIN = 9.0  # junction box half-size beyond the widest arm (room for turning)
 STOP_LINE_SETBACK = (3.0, 3.5)  # stop line band, metres before the junction edge
 CROSSWALK_SETBACK = (0.3, 2.8)
@@ -121,115 +132,6 @@ def stable_token(*parts: object, length: int = 16) -> str:
     while len(digest) < length:
         digest += hashlib.sha1(digest.encode("utf8")).hexdigest()
     return digest[:length]
-
-
-def _wrap(angle):
-    return (np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi
-
-
-def _direction(angle: float) -> np.ndarray:
-    return np.array([np.cos(angle), np.sin(angle)])
-
-
-# --------------------------------------------------------------------------------------------
-# Curve geometry
-# --------------------------------------------------------------------------------------------
-
-
-def _integrate_curvature(start: np.ndarray, heading: float, kappa: np.ndarray, ds: float) -> Tuple[np.ndarray, np.ndarray]:
-    """Points (N+1, 2) and headings (N+1,) of the curve with curvature ``kappa`` per step ``ds``."""
-    headings = heading + np.concatenate([[0.0], np.cumsum(kappa * ds)])
-    mid = 0.5 * (headings[:-1] + headings[1:])
-    steps = np.stack([np.cos(mid), np.sin(mid)], axis=1) * ds
-    xy = np.asarray(start, dtype=float) + np.concatenate([np.zeros((1, 2)), np.cumsum(steps, axis=0)])
-    return xy, headings
-
-
-def _bump_kappa(length: float, angle: float, ds: float, ramp: float = 0.5) -> np.ndarray:
-    """Curvature per step ``ds`` of a smooth turn of total ``angle``: curvature rises from zero
-    with a sin^2 ramp over the first ``ramp`` fraction, holds, and falls back to zero at the end
-    (``ramp`` = 0.5: a pure sin^2 bump; smaller: closer to a circular arc)."""
-    n = max(2, int(round(length / ds)))
-    u = (np.arange(n) + 0.5) / n
-    shape = np.ones(n)
-    rising, falling = u < ramp, u > 1.0 - ramp
-    shape[rising] = np.sin(np.pi * u[rising] / (2 * ramp)) ** 2
-    shape[falling] = np.sin(np.pi * (1.0 - u[falling]) / (2 * ramp)) ** 2
-    return angle * shape / (shape.sum() * ds)
-
-
-def _offset(xy: np.ndarray, heading: np.ndarray, distance: float) -> np.ndarray:
-    """Parallel curve ``distance`` to the left (negative: right)."""
-    return xy + distance * np.stack([-np.sin(heading), np.cos(heading)], axis=1)
-
-
-def _headings_of(xy: np.ndarray) -> np.ndarray:
-    d = np.gradient(xy, axis=0)
-    return np.arctan2(d[:, 1], d[:, 0])
-
-
-def _connector_curve(p: np.ndarray, hp: float, q: np.ndarray, hq: float, ds: float = 0.25) -> Tuple[np.ndarray, np.ndarray]:
-    """Smooth centre line from pose (p, hp) to pose (q, hq): a quintic lane shift when the
-    headings agree, otherwise straight + symmetric sin^2 turn (+ straight) so that curvature is
-    zero where it joins the lanes."""
-    turn = float(_wrap(hq - hp))
-    if abs(turn) < 1e-3:
-        c, s = np.cos(hp), np.sin(hp)
-        dx, dy = (q - p) @ np.array([[c, -s], [s, c]])
-        if dx <= 0:
-            raise ValueError("connector end lies behind its start")
-        n = max(4, int(np.ceil(dx / ds)))
-        u = np.linspace(0.0, 1.0, n + 1)
-        lx = u * dx
-        ly = dy * (10 * u**3 - 15 * u**4 + 6 * u**5)
-        xy = p + np.stack([lx * c - ly * s, lx * s + ly * c], axis=1)
-        return xy, _headings_of(xy)
-    u_dir, w_dir = _direction(hp), _direction(hq)
-    a, b = np.linalg.solve(np.stack([u_dir, w_dir], axis=1), q - p)
-    if a <= 0 or b <= 0:
-        raise ValueError("connector tangents do not meet ahead of the start")
-    d = min(a, b)
-    # unit-length turn: distance from its start to the meeting point of the end tangents
-    unit_xy, _ = _integrate_curvature(np.zeros(2), 0.0, _bump_kappa(1.0, turn, 1.0 / 400, TURN_RAMP), 1.0 / 400)
-    ua, _ = np.linalg.solve(np.stack([np.array([1.0, 0.0]), _direction(turn)], axis=1), unit_xy[-1])
-    length = d / ua
-    pre = a - d
-    pieces = []
-    start = p.copy()
-    if pre > 1e-3:
-        n = max(1, int(np.ceil(pre / ds)))
-        pieces.append(np.linspace(start, start + pre * u_dir, n + 1)[:-1])
-        start = start + pre * u_dir
-    step = length / max(8, int(round(length / ds)))
-    curve, _ = _integrate_curvature(start, hp, _bump_kappa(length, turn, step, TURN_RAMP), step)
-    post = float(np.linalg.norm(q - curve[-1]))
-    if post > 0.05:
-        pieces.append(curve[:-1])
-        n = max(1, int(np.ceil(post / ds)))
-        pieces.append(np.linspace(curve[-1], q, n + 1))
-    else:
-        # no closing straight: spread the (sub-millimetre) integration error along the turn
-        u = np.linspace(0.0, 1.0, len(curve))[:, None]
-        pieces.append(curve + u * (q - curve[-1]))
-    xy = np.concatenate(pieces)
-    return xy, _headings_of(xy)
-
-
-def _polygon_between(left: np.ndarray, right: np.ndarray) -> Polygon:
-    poly = Polygon(np.concatenate([left, right[::-1]]))
-    if not poly.is_valid:
-        poly = poly.buffer(0)
-    return poly
-
-
-def _as_polygon(geom) -> Polygon:
-    """Single Polygon of a union (tiny gaps closed; a convex hull as the last resort)."""
-    if geom.geom_type == "Polygon":
-        return geom
-    closed = geom.buffer(0.05).buffer(-0.05)
-    if closed.geom_type == "Polygon":
-        return closed
-    return geom.convex_hull
 
 
 # --------------------------------------------------------------------------------------------
@@ -373,40 +275,40 @@ class _NetworkBuilder:
             sign = -1.0 if direction == "fwd" else 1.0  # fwd lanes on the right of the reference line
             bounds = []
             for k in range(num_lanes + 1):
-                line = _offset(ref, heading, sign * k * w)
+                line = offset_polyline(ref, heading, sign * k * w)
                 line = line if direction == "fwd" else line[::-1]
                 fid = self.new_id()
                 net.boundaries[fid] = line
                 bounds.append(fid)
             lane_fids = []
             for i in range(num_lanes):
-                centre = _offset(ref, heading, sign * (i + 0.5) * w)
+                centre = offset_polyline(ref, heading, sign * (i + 0.5) * w)
                 centre = centre if direction == "fwd" else centre[::-1]
                 left, right = net.boundaries[bounds[i]], net.boundaries[bounds[i + 1]]
                 lane = LaneRecord(
                     fid=self.new_id(), group_fid=group_fid, index=i, centre=centre, left=left, right=right,
                     left_boundary_fid=bounds[i], right_boundary_fid=bounds[i + 1], speed_limit=speed_limit,
-                    polygon=_polygon_between(left, right),
+                    polygon=polygon_between(left, right),
                 )
                 net.lanes[lane.fid] = lane
                 lane_fids.append(lane.fid)
             outer_left, outer_right = net.boundaries[bounds[0]], net.boundaries[bounds[-1]]
-            net.groups[group_fid] = GroupRecord(group_fid, False, lane_fids, _polygon_between(outer_left, outer_right), road_fid=road_fid)
+            net.groups[group_fid] = GroupRecord(group_fid, False, lane_fids, polygon_between(outer_left, outer_right), road_fid=road_fid)
             groups[direction] = group_fid
-        polygon = _polygon_between(_offset(ref, heading, hw), _offset(ref, heading, -hw))
+        polygon = polygon_between(offset_polyline(ref, heading, hw), offset_polyline(ref, heading, -hw))
         road = RoadRecord(road_fid, ref, heading, num_lanes, speed_limit, groups["fwd"], groups["bwd"], polygon, is_route)
         net.roads[road_fid] = road
         for side in (1.0, -1.0):
-            inner = _offset(ref, heading, side * (hw + SIDEWALK_GAP))
-            outer = _offset(ref, heading, side * (hw + SIDEWALK_GAP + SIDEWALK_WIDTH))
-            net.walkways[self.new_id()] = _polygon_between(inner, outer)
-            net.walk_paths.append(_offset(ref, heading, side * (hw + SIDEWALK_GAP + SIDEWALK_WIDTH / 2)))
+            inner = offset_polyline(ref, heading, side * (hw + SIDEWALK_GAP))
+            outer = offset_polyline(ref, heading, side * (hw + SIDEWALK_GAP + SIDEWALK_WIDTH))
+            net.walkways[self.new_id()] = polygon_between(inner, outer)
+            net.walk_paths.append(offset_polyline(ref, heading, side * (hw + SIDEWALK_GAP + SIDEWALK_WIDTH / 2)))
         self.occupied.append((road_fid, _corridor(ref, hw)))
         return road
 
     def add_junction(self, centre: np.ndarray, heading: float, half_size: float) -> JunctionRecord:
         fid = self.new_id()
-        corners = [centre + half_size * (_direction(heading + a) + _direction(heading + a + np.pi / 2)) for a in (0, np.pi / 2, np.pi, 1.5 * np.pi)]
+        corners = [centre + half_size * (direction_vector(heading + a) + direction_vector(heading + a + np.pi / 2)) for a in (0, np.pi / 2, np.pi, 1.5 * np.pi)]
         junction = JunctionRecord(fid, centre, heading, half_size, Polygon(corners))
         self.net.junctions[fid] = junction
         self.occupied.append((fid, junction.polygon.buffer(1.0, join_style="mitre")))
@@ -432,7 +334,7 @@ def _attach_arm(builder: _NetworkBuilder, junction: JunctionRecord, arm: int, ro
     edge = road.ref[-1] if road_ends_here else road.ref[0]
     in_group, out_group = (road.fwd_group, road.bwd_group) if road_ends_here else (road.bwd_group, road.fwd_group)
     junction.arms[arm] = ArmRecord(
-        road.fid, in_group, out_group, edge.copy(), -_direction(out_heading), road.num_lanes * LANE_WIDTH, phase=arm % 2,
+        road.fid, in_group, out_group, edge.copy(), -direction_vector(out_heading), road.num_lanes * LANE_WIDTH, phase=arm % 2,
     )
 
 
@@ -466,18 +368,18 @@ def _finalize_junction(builder: _NetworkBuilder, junction: JunctionRecord) -> No
                 p, q = src.centre[-1], dst.centre[0]
                 hp = float(np.arctan2(*(src.centre[-1] - src.centre[-2])[::-1]))
                 hq = float(np.arctan2(*(dst.centre[1] - dst.centre[0])[::-1]))
-                centre, heads = _connector_curve(p, hp, q, hq)
+                centre, heads = connector_curve(p, hp, q, hq)
                 kappa = np.abs(np.gradient(np.unwrap(heads)) / np.maximum(np.linalg.norm(np.gradient(centre, axis=0), axis=1), 1e-6))
                 limit = min(src.speed_limit, dst.speed_limit)
                 if maneuver != "straight":
                     limit = min(limit, float(np.sqrt(LATERAL_ACCEL / max(kappa.max(), 1e-3))))
-                left, right = _offset(centre, heads, LANE_WIDTH / 2), _offset(centre, heads, -LANE_WIDTH / 2)
+                left, right = offset_polyline(centre, heads, LANE_WIDTH / 2), offset_polyline(centre, heads, -LANE_WIDTH / 2)
                 lb, rb = builder.new_id(), builder.new_id()
                 net.boundaries[lb], net.boundaries[rb] = left, right
                 lane = LaneRecord(
                     fid=builder.new_id(), group_fid=group_fid, index=i, centre=centre, left=left, right=right,
                     left_boundary_fid=lb, right_boundary_fid=rb, speed_limit=round(limit, 2),
-                    polygon=_polygon_between(left, right), is_connector=True, from_lane=in_fid, to_lane=dst.fid,
+                    polygon=polygon_between(left, right), is_connector=True, from_lane=in_fid, to_lane=dst.fid,
                     stop_line_fids=[arm_in.stop_line_fid], junction_fid=junction.fid, maneuver=maneuver,
                     successors=[dst.fid], predecessors=[in_fid],
                 )
@@ -485,7 +387,7 @@ def _finalize_junction(builder: _NetworkBuilder, junction: JunctionRecord) -> No
                 src.successors.append(lane.fid)
                 dst.predecessors.append(lane.fid)
                 lane_fids.append(lane.fid)
-            polygon = _as_polygon(unary_union([net.lanes[f].polygon for f in lane_fids]))
+            polygon = as_polygon(unary_union([net.lanes[f].polygon for f in lane_fids]))
             net.groups[group_fid] = GroupRecord(
                 group_fid, True, lane_fids, polygon, from_group=arm_in.in_group, to_group=arm_out.out_group,
                 intersection_fid=junction.fid, maneuver=maneuver,
@@ -509,7 +411,7 @@ def _sample_road_shape(rng: np.random.Generator, length: float, allow_curves: bo
             break
         lead = rng.uniform(10.0, max(10.0, (remaining - curve_len - 25.0) / 2))
         pieces.append(np.zeros(int(lead / ds)))
-        pieces.append(_bump_kappa(curve_len, angle, ds))
+        pieces.append(bump_kappa(curve_len, angle, ds))
         remaining -= lead + curve_len
     pieces.append(np.zeros(max(int(25.0 / ds), int(remaining / ds))))
     return np.concatenate(pieces)
@@ -546,7 +448,7 @@ def _try_generate_network(rng: np.random.Generator, id_base: int, route_length: 
         for tries in range(25):
             length = rng.uniform(110.0, 190.0) if first else rng.uniform(70.0, 170.0)
             kappa = _sample_road_shape(rng, length, allow_curves=tries < 18)
-            ref, heads = _integrate_curvature(position, heading, kappa, 0.5)
+            ref, heads = integrate_curvature(position, heading, kappa, 0.5)
             ignore = [pending_junction.fid] if pending_junction is not None else []
             if not builder.blocked(_corridor(ref, num_lanes * LANE_WIDTH), ignore):
                 break
@@ -556,7 +458,7 @@ def _try_generate_network(rng: np.random.Generator, id_base: int, route_length: 
         if pending_junction is not None:
             _attach_arm(builder, pending_junction, pending_arm, road, road_ends_here=False)
         route_roads.append(road)
-        total += _polyline_length(ref)
+        total += polyline_length(ref)
         first = False
         if total >= route_length:
             break
@@ -570,12 +472,12 @@ def _try_generate_network(rng: np.random.Generator, id_base: int, route_length: 
             exit_arm = ARM_OF_MANEUVER[maneuver]
             stub_lanes[exit_arm] = next_lanes
             half = max(num_lanes, max(stub_lanes.values())) * LANE_WIDTH + JUNCTION_MARGIN
-            centre = end + half * _direction(end_heading)
-            probe = Polygon([centre + half * (_direction(end_heading + a) + _direction(end_heading + a + np.pi / 2)) for a in (0, np.pi / 2, np.pi, 1.5 * np.pi)])
+            centre = end + half * direction_vector(end_heading)
+            probe = Polygon([centre + half * (direction_vector(end_heading + a) + direction_vector(end_heading + a + np.pi / 2)) for a in (0, np.pi / 2, np.pi, 1.5 * np.pi)])
             if builder.blocked(probe.buffer(1.0, join_style="mitre"), ignore=[road.fid]):
                 continue
-            exit_start = centre + half * _direction(end_heading + (np.pi + exit_arm * np.pi / 2))
-            exit_probe = _corridor(np.linspace(exit_start, exit_start + 40.0 * _direction(end_heading + np.pi + exit_arm * np.pi / 2), 81), next_lanes * LANE_WIDTH)
+            exit_start = centre + half * direction_vector(end_heading + (np.pi + exit_arm * np.pi / 2))
+            exit_probe = _corridor(np.linspace(exit_start, exit_start + 40.0 * direction_vector(end_heading + np.pi + exit_arm * np.pi / 2), 81), next_lanes * LANE_WIDTH)
             if builder.blocked(exit_probe, ignore=[road.fid]):
                 continue
             placed = True
@@ -590,15 +492,15 @@ def _try_generate_network(rng: np.random.Generator, id_base: int, route_length: 
             if arm == exit_arm or rng.random() < 0.2:
                 continue
             out_heading = _arm_direction(junction, arm)
-            start = centre + half * _direction(out_heading)
+            start = centre + half * direction_vector(out_heading)
             for stub_len in (rng.uniform(45.0, 80.0), 25.0):
-                ref_s, heads_s = _integrate_curvature(start, out_heading, np.zeros(int(stub_len / 0.5)), 0.5)
+                ref_s, heads_s = integrate_curvature(start, out_heading, np.zeros(int(stub_len / 0.5)), 0.5)
                 if not builder.blocked(_corridor(ref_s, stub_lanes[arm] * LANE_WIDTH), ignore=[junction.fid]):
                     stub = builder.add_road(ref_s, heads_s, stub_lanes[arm], float(rng.choice(SPEED_LIMITS[:3])), is_route=False)
                     _attach_arm(builder, junction, arm, stub, road_ends_here=False)
                     break
         pending_junction, pending_arm = junction, exit_arm
-        position, heading = centre + half * _direction(_arm_direction(junction, exit_arm)), float(_arm_direction(junction, exit_arm))
+        position, heading = centre + half * direction_vector(_arm_direction(junction, exit_arm)), float(_arm_direction(junction, exit_arm))
         num_lanes = next_lanes
     for junction in builder.net.junctions.values():
         _finalize_junction(builder, junction)
@@ -627,7 +529,7 @@ def _add_carpark(builder: _NetworkBuilder, rng: np.random.Generator, roads: Sequ
         p, h = road.ref[i], float(road.heading[i])
         side = float(rng.choice([-1.0, 1.0]))
         hw = road.num_lanes * LANE_WIDTH
-        along, across = _direction(h), side * np.array([-np.sin(h), np.cos(h)])
+        along, across = direction_vector(h), side * np.array([-np.sin(h), np.cos(h)])
         depth, length = 20.0, 30.0
         near = hw + SIDEWALK_GAP + SIDEWALK_WIDTH + 1.5
         c0 = p + across * near
@@ -653,7 +555,7 @@ def _add_buildings(builder: _NetworkBuilder, rng: np.random.Generator) -> None:
     palette = np.array([[150, 140, 130], [120, 110, 105], [170, 165, 155], [110, 120, 135], [140, 105, 90], [185, 180, 170]])
     for road in net.roads.values():
         hw = road.num_lanes * LANE_WIDTH
-        cum = _cumulative_length(road.ref)
+        cum = cumulative_length(road.ref)
         for side in (1.0, -1.0):
             s = rng.uniform(0.0, 12.0)
             while s < cum[-1] - 10:
@@ -663,7 +565,7 @@ def _add_buildings(builder: _NetworkBuilder, rng: np.random.Generator) -> None:
                 h = float(road.heading[i])
                 lateral = hw + SIDEWALK_GAP + SIDEWALK_WIDTH + rng.uniform(2.0, 7.0) + depth / 2
                 centre = road.ref[i] + side * lateral * np.array([-np.sin(h), np.cos(h)])
-                along, across = _direction(h), np.array([-np.sin(h), np.cos(h)])
+                along, across = direction_vector(h), np.array([-np.sin(h), np.cos(h)])
                 fp = Polygon([centre + sa * along * size_along / 2 + sc * across * depth / 2 for sa, sc in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
                 if rng.random() < 0.7 and not builder.blocked(fp.buffer(0.5)) and not any(fp.buffer(1.0).intersects(t) for t in taken):
                     taken.append(fp)
@@ -693,11 +595,11 @@ class LanePath:
             owner.append(np.full(len(c), k))
         xy_raw = np.concatenate(points)
         owner_raw = np.concatenate(owner)
-        cum = _cumulative_length(xy_raw)
+        cum = cumulative_length(xy_raw)
         self.s = np.arange(0.0, cum[-1], PATH_DS)
         self.xy = np.stack([np.interp(self.s, cum, xy_raw[:, 0]), np.interp(self.s, cum, xy_raw[:, 1])], axis=1)
         self.lane_index = owner_raw[np.clip(np.searchsorted(cum, self.s, side="right") - 1, 0, len(owner_raw) - 1)]
-        self.heading = np.unwrap(_headings_of(self.xy))
+        self.heading = np.unwrap(headings_of(self.xy))
         kappa = np.gradient(self.heading) / PATH_DS
         self.kappa = np.convolve(np.pad(kappa, 4, mode="edge"), np.ones(9) / 9, mode="valid")
         self.lane_start = np.array([self.s[self.lane_index == k].min() if np.any(self.lane_index == k) else np.inf for k in range(len(self.lane_fids))])
@@ -881,26 +783,6 @@ def _track_from_drive(path: LanePath, s: np.ndarray):
     return np.stack([x, y], axis=1), h, k
 
 
-def _circles(xy: np.ndarray, heading: np.ndarray, length: float, width: float, n: int = 3) -> Tuple[np.ndarray, float]:
-    """Centres (T, n, 2) and radius of n circles covering an oriented box."""
-    seg = length / n
-    offsets = (np.arange(n) + 0.5) * seg - length / 2
-    d = np.stack([np.cos(heading), np.sin(heading)], axis=1)
-    centres = xy[:, None, :] + offsets[None, :, None] * d[:, None, :]
-    return centres, math.hypot(seg / 2, width / 2)
-
-
-def _clearance(a_xy, a_h, a_size, a_valid, b_xy, b_h, b_size, b_valid) -> float:
-    """Smallest gap between two boxes over the time steps where both exist (circle cover)."""
-    both = a_valid & b_valid
-    if not both.any():
-        return np.inf
-    ca, ra = _circles(a_xy[both], a_h[both], a_size[0], a_size[1])
-    cb, rb = _circles(b_xy[both], b_h[both], b_size[0], b_size[1])
-    d = np.linalg.norm(ca[:, :, None, :] - cb[:, None, :, :], axis=-1)
-    return float(d.min() - ra - rb)
-
-
 _VEHICLE_COLOURS = np.array([[235, 235, 235], [25, 25, 28], [160, 162, 168], [95, 98, 105], [160, 25, 30], [30, 60, 140], [30, 80, 50], [200, 170, 60], [120, 70, 40]])
 
 
@@ -915,14 +797,14 @@ def _sample_vehicle_size(rng: np.random.Generator) -> np.ndarray:
 
 def _random_continuation(net: RoadNetwork, rng: np.random.Generator, first_lane: int, length: float) -> List[int]:
     lanes = [first_lane]
-    total = _polyline_length(net.lanes[first_lane].centre)
+    total = polyline_length(net.lanes[first_lane].centre)
     while total < length:
         succ = net.lanes[lanes[-1]].successors
         if not succ:
             break
         nxt = int(succ[int(rng.integers(len(succ)))])
         lanes.append(nxt)
-        total += _polyline_length(net.lanes[nxt].centre)
+        total += polyline_length(net.lanes[nxt].centre)
     return lanes
 
 
@@ -1004,7 +886,7 @@ def _simulate_traffic(
     tracks: List[Track] = [] if lead is None else [lead]
     driven = LineString(ego.xy[:: max(1, len(ego.xy) // 200)]) if len(ego.xy) > 1 else Point(ego.xy[0])
     candidates = [lane for lane in net.lanes.values() if not lane.is_connector and LineString(lane.centre).distance(driven) < 120.0]
-    lengths = np.array([_polyline_length(lane.centre) for lane in candidates])
+    lengths = np.array([polyline_length(lane.centre) for lane in candidates])
     duration = num_steps * SIM_DT
     target = int(rng.integers(8, 17))
     for _ in range(target * 4):
@@ -1025,11 +907,11 @@ def _simulate_traffic(
         s, v, _ = _drive(path, caps, s0, v0, num_steps, driver, rules)
         xy, heading, _ = _track_from_drive(path, s)
         valid = s < path.length - 1.0
-        if _clearance(ego_centre, ego.heading, ego_size, ego_valid, xy, heading, size, valid) < 1.0:
+        if box_clearance(ego_centre, ego.heading, ego_size, ego_valid, xy, heading, size, valid) < 1.0:
             continue
-        if any(_clearance(p, ego.heading, ego_size, ego_valid, xy, heading, size, valid) < 0.0 for p in ego_probes):
+        if any(box_clearance(p, ego.heading, ego_size, ego_valid, xy, heading, size, valid) < 0.0 for p in ego_probes):
             continue
-        if any(_clearance(t.xy, t.heading, t.size, t.valid, xy, heading, size, valid) < 0.3 for t in tracks if t.name == "vehicle"):
+        if any(box_clearance(t.xy, t.heading, t.size, t.valid, xy, heading, size, valid) < 0.3 for t in tracks if t.name == "vehicle"):
             continue
         colour = _VEHICLE_COLOURS[int(rng.integers(len(_VEHICLE_COLOURS)))]
         tracks.append(Track(f"veh{len(tracks)}", "vehicle", size, colour, valid, xy, heading, v))
@@ -1038,7 +920,7 @@ def _simulate_traffic(
     for k in range(int(rng.integers(2, 8)) if walk else 0):
         line = walk[int(rng.integers(len(walk)))]
         line = line if rng.random() < 0.5 else line[::-1]
-        cum = _cumulative_length(line)
+        cum = cumulative_length(line)
         speed = rng.uniform(0.9, 1.5)
         s = rng.uniform(0.0, cum[-1]) + speed * np.arange(num_steps + 1) * SIM_DT
         valid = s < cum[-1]
@@ -1158,12 +1040,12 @@ def _paint_layers(net: RoadNetwork) -> List[object]:
     for road in net.roads.values():
         ref, h, n = road.ref, road.heading, road.num_lanes
         for side in (0.18, -0.18):
-            items.append(PaintLine(SURFACE_YELLOW, _offset(ref, h, side), 0.15))
+            items.append(PaintLine(SURFACE_YELLOW, offset_polyline(ref, h, side), 0.15))
         for k in range(1, n):
             for sign in (1.0, -1.0):
-                items.append(PaintLine(SURFACE_WHITE, _offset(ref, h, sign * k * LANE_WIDTH), 0.15, dash_m=(3.0, 6.0)))
+                items.append(PaintLine(SURFACE_WHITE, offset_polyline(ref, h, sign * k * LANE_WIDTH), 0.15, dash_m=(3.0, 6.0)))
         for sign in (1.0, -1.0):
-            items.append(PaintLine(SURFACE_WHITE, _offset(ref, h, sign * (n * LANE_WIDTH - 0.3)), 0.15))
+            items.append(PaintLine(SURFACE_WHITE, offset_polyline(ref, h, sign * (n * LANE_WIDTH - 0.3)), 0.15))
     for junction in net.junctions.values():
         for arm in junction.arms.values():
             d, e = arm.inward, arm.edge_point
@@ -1266,7 +1148,7 @@ def _annotations(world: LogWorld, step: int, frame_idx: int, pose: Tuple[float, 
         if math.hypot(dx, dy) > radius:
             continue
         lx, ly = dx * c + dy * s, -dx * s + dy * c
-        rel_yaw = float(_wrap(t.heading[step] - yaw))
+        rel_yaw = float(wrap_angle(t.heading[step] - yaw))
         boxes.append([lx, ly, t.size[2] / 2, t.size[0], t.size[1], t.size[2], rel_yaw])
         v = t.speed[step]
         vx, vy = v * np.cos(t.heading[step]), v * np.sin(t.heading[step])
@@ -1326,7 +1208,7 @@ def _ego_frame_dict(
 ) -> Dict[str, object]:
     ego, step = world.ego, frame_idx * STEPS_PER_FRAME
     x, y = ego.xy[step]
-    yaw = float(_wrap(ego.heading[step]))
+    yaw = float(wrap_angle(ego.heading[step]))
     v, a, kappa = float(ego.v[step]), float(ego.a[step]), float(ego.kappa[step])
     gx, gy = x + world.origin[0], y + world.origin[1]
     t = step * SIM_DT
@@ -1411,7 +1293,7 @@ def _world_record(world: LogWorld) -> Dict[str, object]:
             "time_s": np.arange(len(ego.s)) * SIM_DT,
             "x": ego.xy[:, 0] + world.origin[0],
             "y": ego.xy[:, 1] + world.origin[1],
-            "heading": _wrap(ego.heading),
+            "heading": wrap_angle(ego.heading),
             "speed": ego.v.copy(),
             "accel": ego.a.copy(),
             "curvature": ego.kappa.copy(),
@@ -1505,7 +1387,7 @@ def _two_stage_for_log(
                 world, first_frame * STEPS_PER_FRAME, last_frame * STEPS_PER_FRAME, (c + nf) * FRAME_INTERVAL_S, lateral, longitudinal)
             centre = xy + EGO_REAR_AXLE_TO_CENTER * np.stack([np.cos(heading), np.sin(heading)], axis=1)
             valid = np.ones(len(steps), bool)
-            if any(_clearance(centre, heading, ego_size, valid, t.xy[steps], t.heading[steps], t.size, t.valid[steps]) < 0.2 for t in world.tracks):
+            if any(box_clearance(centre, heading, ego_size, valid, t.xy[steps], t.heading[steps], t.size, t.valid[steps]) < 0.2 for t in world.tracks):
                 continue
             if any(world.lights.is_red(j, ph, k * SIM_DT) and s_line - 0.3 < sk + EGO_FRONT_OVERHANG < s_line + 40.0
                    for j, s_line, ph in events for k, sk in zip(steps, s)):
@@ -1553,7 +1435,7 @@ def _synthetic_frame(world: LogWorld, rig, frame_idx: int, token: str, pose, vel
             "instance_tokens": anns["instance_tokens"], "track_tokens": anns["track_tokens"],
         },
         "ego_status": {
-            "ego_pose": np.array([x + world.origin[0], y + world.origin[1], float(_wrap(yaw))], dtype=np.float64),
+            "ego_pose": np.array([x + world.origin[0], y + world.origin[1], float(wrap_angle(yaw))], dtype=np.float64),
             "ego_velocity": np.asarray(vel, dtype=np.float32),
             "ego_acceleration": np.asarray(acc, dtype=np.float32),
             "driving_command": _driving_command(world.net, world.ego.path, s),

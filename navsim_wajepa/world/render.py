@@ -24,6 +24,8 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 from PIL import Image, ImageDraw
 
+from navsim_wajepa.world.geometry import cumulative_length
+
 # Camera names in the order of the OpenScene ``cams`` dict.
 OPENSCENE_CAMERA_NAMES: Tuple[str, ...] = (
     "CAM_F0", "CAM_L0", "CAM_R0", "CAM_L1", "CAM_R1", "CAM_L2", "CAM_R2", "CAM_B0",
@@ -211,22 +213,12 @@ class GroundRaster:
         return GroundRaster(xmin, ymin, resolution, levels)
 
 
-def _polyline_length(points: np.ndarray) -> float:
-    """Arc length of a polyline (K, 2): the sum of its segment lengths."""
-    return float(np.sum(np.linalg.norm(np.diff(points, axis=0), axis=1)))
-
-
-def _cumulative_length(points: np.ndarray) -> np.ndarray:
-    """(K,) arc length from the first point to each point of a polyline (K, 2); starts at 0."""
-    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
-
-
 def _dash_pieces(coords: np.ndarray, dash: Optional[Tuple[float, float]]) -> List[np.ndarray]:
     """Cut a polyline into the 'on' pieces of a dash pattern (solid: the polyline itself)."""
     if dash is None or len(coords) < 2:
         return [coords]
     on, off = dash
-    s = _cumulative_length(coords)
+    s = cumulative_length(coords)
     pieces = []
     start = 0.0
     while start < s[-1]:
