@@ -142,9 +142,10 @@ def _rows_of_network(net: Mapping, dx: float, dy: float) -> Dict[str, List[dict]
 def _placeholder_record(location: str) -> dict:
     """A small network for a map location that has no logs (all layers need rows)."""
     from navsim_wajepa.data import synthetic
+    from navsim_wajepa.world.network import generate_network
 
     rng = np.random.default_rng(12345)
-    net, _ = synthetic._generate_network(rng, id_base=1, route_length=250.0)  # >= one junction
+    net, _ = generate_network(rng, id_base=1, route_length=250.0)  # >= one junction
     from dataclasses import asdict
 
     _, base_e, base_n = synthetic.LOCATION_CRS[location]
