@@ -14,9 +14,10 @@ pytest.importorskip("pyogrio")
 from shapely.geometry import Point, Polygon  # noqa: E402
 from shapely.ops import unary_union  # noqa: E402
 
-from navsim_wajepa.data import maps, synthetic  # noqa: E402
+from navsim_wajepa.data import synthetic  # noqa: E402
 from navsim_wajepa.data.synthetic import LOCATION_CRS, NUPLAN_MAP_LOCATIONS, write_world  # noqa: E402
 from navsim_wajepa.vehicle import EGO_FRONT_OVERHANG, EGO_REAR_OVERHANG, EGO_WIDTH  # noqa: E402
+from navsim_wajepa.world import maps  # noqa: E402
 
 # layer -> columns nuPlan's map API reads (research/navsim_maps.md section 2)
 REQUIRED_COLUMNS = {

@@ -54,6 +54,7 @@ from navsim_wajepa.world.geometry import (
     offset_polyline,
     wrap_angle,
 )
+from navsim_wajepa.world.locations import DRIVING_LOCATIONS, LOCATION_CRS, NUPLAN_MAP_LOCATIONS
 from navsim_wajepa.world.network import (
     CROSSWALK_SETBACK,
     LANE_WIDTH,
@@ -106,15 +107,6 @@ __all__ = [
     "load_world_geometry",
 ]
 
-NUPLAN_MAP_LOCATIONS: Tuple[str, ...] = ("sg-one-north", "us-ma-boston", "us-nv-las-vegas-strip", "us-pa-pittsburgh-hazelwood")
-DRIVING_LOCATIONS: Tuple[str, ...] = ("us-ma-boston", "us-nv-las-vegas-strip", "us-pa-pittsburgh-hazelwood")
-# projected CRS (UTM zone of the city, as nuPlan uses) and a plausible base position in it
-LOCATION_CRS: Dict[str, Tuple[str, float, float]] = {
-    "sg-one-north": ("EPSG:32648", 365_000.0, 143_000.0),
-    "us-ma-boston": ("EPSG:32619", 330_000.0, 4_689_000.0),
-    "us-nv-las-vegas-strip": ("EPSG:32611", 664_000.0, 3_996_000.0),
-    "us-pa-pittsburgh-hazelwood": ("EPSG:32617", 587_000.0, 4_474_000.0),
-}
 WORLD_FORMAT_VERSION = 1
 CELL_SIZE_M = 5_000.0  # every log's world lives in its own cell of this size
 CELL_GRID = 127  # cells per row of the layout grid
@@ -865,7 +857,7 @@ def write_world(
             frame_tokens[world.log_name] = world.frame_tokens
             del world, renderer, frames
         if maps_on:
-            from navsim_wajepa.data import maps as maps_module
+            from navsim_wajepa.world import maps as maps_module
 
             others = []
             for other_dir in sorted((out / "synthetic_world").glob("*")) if (out / "synthetic_world").is_dir() else []:

@@ -12,7 +12,7 @@ comes from one counter per log, so ids are unique across all layers (nuPlan need
 between ``lane_groups_polygons`` and ``lane_group_connectors``). A location without logs
 gets a small placeholder network so every layer of every map has rows.
 
-Input: the world records ``synthetic.py`` writes (``network`` = ``asdict(RoadNetwork)`` in
+Input: the world records ``write_world`` writes (``network`` = ``asdict(RoadNetwork)`` in
 local coordinates, ``origin`` = global offset, ``map_location``).
 """
 
@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import os
+from dataclasses import asdict
 from pathlib import Path
 from typing import Dict, List, Mapping, Sequence, Tuple
 
@@ -29,6 +30,8 @@ from shapely.affinity import translate
 from shapely.geometry import LineString
 
 from navsim_wajepa.fileio import atomic_path, atomic_write_text
+from navsim_wajepa.world.locations import LOCATION_CRS, NUPLAN_MAP_LOCATIONS
+from navsim_wajepa.world.network import generate_network
 
 MAP_VERSION_FILE = "nuplan-maps-v1.0.json"
 SYNTHETIC_MAP_VERSION = "synthetic-1.0"
@@ -141,22 +144,15 @@ def _rows_of_network(net: Mapping, dx: float, dy: float) -> Dict[str, List[dict]
 
 def _placeholder_record(location: str) -> dict:
     """A small network for a map location that has no logs (all layers need rows)."""
-    from navsim_wajepa.data import synthetic
-    from navsim_wajepa.world.network import generate_network
-
     rng = np.random.default_rng(12345)
     net, _ = generate_network(rng, id_base=1, route_length=250.0)  # >= one junction
-    from dataclasses import asdict
-
-    _, base_e, base_n = synthetic.LOCATION_CRS[location]
+    _, base_e, base_n = LOCATION_CRS[location]
     return {"network": asdict(net), "origin": np.array([base_e - 20_000.0, base_n - 20_000.0]), "map_location": location, "log_name": "<placeholder>"}
 
 
 def write_maps(maps_root, worlds: Sequence[Mapping], locations: Sequence[str] = None) -> Dict[str, Path]:
     """Write the version json and one GeoPackage per nuPlan location covering ``worlds``."""
     import pyogrio
-
-    from navsim_wajepa.data.synthetic import NUPLAN_MAP_LOCATIONS
 
     locations = list(locations or NUPLAN_MAP_LOCATIONS)
     maps_root = Path(maps_root)
@@ -178,8 +174,6 @@ def _write_location_maps(maps_root: Path, worlds: Sequence[Mapping], locations: 
     import geopandas as gpd
     import pandas as pd
     import pyogrio
-
-    from navsim_wajepa.data.synthetic import LOCATION_CRS
 
     written = {}
     for location in locations:
