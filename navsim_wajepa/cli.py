@@ -13,7 +13,7 @@ from typing import Dict, List, Optional, Tuple
 
 # name -> (module:function, one-line help)
 COMMANDS: Dict[str, Tuple[str, str]] = {
-    "make-world": ("navsim_wajepa.data.synthetic:make_world_cli", "write a synthetic OpenScene-format world"),
+    "make-world": ("navsim_wajepa.world.write:make_world_cli", "write a synthetic OpenScene-format world"),
     "pretrain": ("navsim_wajepa.train.pretrain:pretrain_cli", "Stage-1 hybrid future-masked pre-training"),
     "action-stats": ("navsim_wajepa.agent.normalization:action_stats_cli", "compute trajectory normalisation statistics"),
     "score": ("navsim_wajepa.eval.multiseed:score_cli", "10-seed NAVSIM scoring through NAVSIM's evaluator"),

@@ -108,7 +108,7 @@ def _temporal(checkpoint: str, clips: torch.Tensor) -> Dict[str, Any]:
 
 
 def run_demo(out_dir: Path, settings: DemoSettings, seed: int = 0, progress: bool = True) -> Dict[str, Any]:
-    from .data.synthetic import write_world
+    from .world import write_world
 
     started = time.time()
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -227,7 +227,7 @@ def _scene_geometry(entries, logs: OpenSceneLogs, world: Path, split: str):
     """Other vehicles' boxes at each future step in the current ego frame, and the drivable
     area in the current ego frame, per held-out scene (scenes read from ``logs``; a reader
     without sensors is enough)."""
-    from .data.synthetic import load_world_geometry
+    from .world import load_world_geometry
 
     drivable: Dict[str, Any] = {}
     boxes, polygons = [], []

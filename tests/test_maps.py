@@ -14,10 +14,15 @@ pytest.importorskip("pyogrio")
 from shapely.geometry import Point, Polygon  # noqa: E402
 from shapely.ops import unary_union  # noqa: E402
 
-from navsim_wajepa.data import synthetic  # noqa: E402
-from navsim_wajepa.data.synthetic import LOCATION_CRS, NUPLAN_MAP_LOCATIONS, write_world  # noqa: E402
 from navsim_wajepa.vehicle import EGO_FRONT_OVERHANG, EGO_REAR_OVERHANG, EGO_WIDTH  # noqa: E402
-from navsim_wajepa.world import maps  # noqa: E402
+from navsim_wajepa.world import (  # noqa: E402
+    LOCATION_CRS,
+    NUPLAN_MAP_LOCATIONS,
+    load_world_geometry,
+    maps,
+    write_world,
+)
+from navsim_wajepa.world.logs import CELL_SIZE_M, build_log_world  # noqa: E402
 
 # layer -> columns nuPlan's map API reads (research/navsim_maps.md section 2)
 REQUIRED_COLUMNS = {
@@ -191,7 +196,7 @@ def test_map_matches_the_world_record_drivable_area_and_poses_sit_at_the_locatio
     info, logs, layers = mapped_world
     for name, frames in logs.items():
         location = frames[0]["map_location"]
-        record = synthetic.load_world_geometry(info.out_dir, info.split, name)
+        record = load_world_geometry(info.out_dir, info.split, name)
         assert record["map_location"] == location and record["crs"] == LOCATION_CRS[location][0]
         lay = layers[location]
         segments = unary_union([g for layer in ("road_segments", "intersections") for g in lay[layer].geometry])
@@ -199,7 +204,7 @@ def test_map_matches_the_world_record_drivable_area_and_poses_sit_at_the_locatio
         assert area.difference(unary_union([segments] + list(lay["generic_drivable_areas"].geometry) + list(lay["carpark_areas"].geometry))).area < 1.0
         base_e, base_n = LOCATION_CRS[location][1:]
         x, y = frames[0]["ego2global_translation"][:2]
-        half = synthetic.CELL_SIZE_M / 2
+        half = CELL_SIZE_M / 2
         assert -half <= x - base_e < 700_000 and -half <= y - base_n < 700_000
 
 
@@ -227,7 +232,7 @@ def test_curved_roads_are_mapped_with_their_curvature(mapped_world):
 
 
 def test_write_maps_rejects_overlapping_ids(tmp_path):
-    world = synthetic._build_log_world("mini", 0, 0, 14)
+    world = build_log_world("mini", 0, 0, 14)
     from dataclasses import asdict
 
     record = {"network": asdict(world.net), "origin": world.origin, "map_location": world.location}

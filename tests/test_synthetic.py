@@ -11,15 +11,19 @@ import pytest
 import yaml
 from PIL import Image
 
-from navsim_wajepa.data import synthetic
-from navsim_wajepa.data.synthetic import (
+from navsim_wajepa.fileio import dump_portable_pickle
+from navsim_wajepa.world import (
     NUPLAN_MAP_LOCATIONS,
     OPENSCENE_CAMERA_NAMES,
+    load_world_geometry,
     make_world_cli,
     write_world,
 )
-from navsim_wajepa.fileio import dump_portable_pickle
+from navsim_wajepa.world import logs as world_logs
+from navsim_wajepa.world import two_stage as world_two_stage
+from navsim_wajepa.world import write as world_write
 from navsim_wajepa.world.render import camera_rig, decode_pcd
+from navsim_wajepa.world.traffic import STEPS_PER_FRAME
 
 FRAME_KEYS = {
     "token", "frame_idx", "timestamp", "log_name", "log_token", "scene_name", "scene_token", "map_location",
@@ -127,17 +131,17 @@ def test_driving_command_is_one_hot_over_left_forward_right_unknown(world):
 
 
 def test_driving_command_announces_the_turn_of_the_route_ahead():
-    world = synthetic._build_log_world("mini", 0, 0, 60)
+    world = world_logs.build_log_world("mini", 0, 0, 60)
     path = world.ego.path
     turns = [(k, world.net.lanes[f].maneuver) for k, f in enumerate(path.lane_fids) if world.net.lanes[f].maneuver in ("left", "right")]
     assert turns, "expected the route of this log to contain a turn"
     k, maneuver = turns[0]
     just_before = path.lane_start[k] - 5.0
-    cmd = synthetic._driving_command(world.net, path, just_before)
+    cmd = world_logs.driving_command(world.net, path, just_before)
     assert cmd[0 if maneuver == "left" else 2] == 1
     far_before = path.lane_start[k] - 200.0
     if far_before > 0 and not any(path.lane_start[j] - far_before < 40 and path.lane_end[j] > far_before for j, _ in turns):
-        assert synthetic._driving_command(world.net, path, far_before)[1] == 1
+        assert world_logs.driving_command(world.net, path, far_before)[1] == 1
 
 
 def test_poses_velocities_and_transforms_are_consistent(world):
@@ -208,8 +212,8 @@ def test_same_seed_writes_identical_worlds_and_another_seed_differs(tmp_path):
 def _find_log_with_a_stop(max_seeds: int = 6):
     for seed in range(max_seeds):
         for idx in range(3):
-            world = synthetic._build_log_world("mini", idx, seed, 40)
-            v = world.ego.v[:: synthetic.STEPS_PER_FRAME]
+            world = world_logs.build_log_world("mini", idx, seed, 40)
+            v = world.ego.v[:: STEPS_PER_FRAME]
             if ((v[:-1] < 0.01) & (v[1:] < 0.01)).any() and ((v[:-1] > 3.0) & (v[1:] > 3.0)).any():
                 return world
     raise AssertionError("no log with both a stop and driving found")
@@ -218,8 +222,8 @@ def _find_log_with_a_stop(max_seeds: int = 6):
 def test_front_camera_changes_while_driving_and_is_still_while_stopped(tmp_path):
     world = _find_log_with_a_stop()
     rig = camera_rig((64, 36))
-    renderer = synthetic._make_renderer(world, rig)
-    frames = synthetic._render_log(world, renderer, tmp_path, write_lidar=False, quality=95)
+    renderer = world_logs.make_renderer(world, rig)
+    frames = world_logs.render_log(world, renderer, tmp_path, write_lidar=False, quality=95)
     images = [np.asarray(Image.open(tmp_path / f["cams"]["CAM_F0"]["data_path"])).astype(np.float64) for f in frames]
     speed = np.array([f["ego_dynamic_state"][0] for f in frames])
     diff = np.array([np.abs(b - a).mean() for a, b in zip(images[:-1], images[1:])])
@@ -233,7 +237,7 @@ def test_front_camera_changes_while_driving_and_is_still_while_stopped(tmp_path)
 def test_interrupted_generation_leaves_nothing_half_written(tmp_path, monkeypatch):
     out = tmp_path / "out"
     kwargs = dict(split="mini", num_logs=2, num_frames=14, image_size=(32, 18), maps=False, write_lidar=False)
-    real = synthetic._render_log
+    real = world_write.render_log
     calls = []
 
     def failing(*args, **kw):
@@ -242,17 +246,17 @@ def test_interrupted_generation_leaves_nothing_half_written(tmp_path, monkeypatc
             raise KeyboardInterrupt("simulated interruption")
         return real(*args, **kw)
 
-    monkeypatch.setattr(synthetic, "_render_log", failing)
+    monkeypatch.setattr(world_write, "render_log", failing)
     with pytest.raises(KeyboardInterrupt):
         write_world(out, **kwargs)
     assert not out.exists()
     assert list(tmp_path.iterdir()) == []  # no temporary sibling left behind
     # an existing world survives a failed regeneration unchanged
-    monkeypatch.setattr(synthetic, "_render_log", real)
+    monkeypatch.setattr(world_write, "render_log", real)
     info = write_world(out, seed=1, **kwargs)
     before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file() and p.suffix == ".pkl"}
     calls.clear()
-    monkeypatch.setattr(synthetic, "_render_log", failing)
+    monkeypatch.setattr(world_write, "render_log", failing)
     with pytest.raises(KeyboardInterrupt):
         write_world(out, seed=2, **kwargs)
     after = {p: p.read_bytes() for p in out.rglob("*") if p.is_file() and p.suffix == ".pkl"}
@@ -316,7 +320,7 @@ def test_world_record_keeps_the_drivable_area_and_the_ego_stays_inside_it(world)
     from shapely.geometry import Point
 
     for name in info.log_names:
-        record = synthetic.load_world_geometry(info.out_dir, info.split, name)
+        record = load_world_geometry(info.out_dir, info.split, name)
         area = record["drivable_area"]
         for f in logs[name]:
             assert area.contains(Point(*f["ego2global_translation"][:2]))
@@ -395,14 +399,15 @@ def test_two_stage_picks_are_two_frames_apart_and_as_many_as_fit():
     for n in range(0, 12):
         candidates = list(range(4, 4 + n))
         for count in range(1, 6):
-            picks = synthetic._two_stage_picks(candidates, count)
+            picks = world_two_stage._two_stage_picks(candidates, count)
             assert set(picks) <= set(candidates) and all(b - a >= 2 for a, b in zip(picks, picks[1:]))
             assert len(picks) == min(count, (n + 1) // 2)
 
 
 def test_two_stage_mapping_never_reuses_a_token_even_when_the_log_is_short(tmp_path, monkeypatch):
     # 24 frames leave current frames 4..7 for three scenes: adjacent picks would share a token
-    monkeypatch.setattr(synthetic, "_render_frame", lambda *args, **kwargs: None)
+    for module in (world_logs, world_two_stage):  # each calls render_frame under its own name
+        monkeypatch.setattr(module, "render_frame", lambda *args, **kwargs: None)
     info = write_world(tmp_path / "w", split="mini", num_logs=1, num_frames=24, image_size=(32, 18), maps=False,
                        write_lidar=False, two_stage=True, two_stage_scenes_per_log=3)
     cfg = info.config_dir / "train_test_split"

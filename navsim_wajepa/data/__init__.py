@@ -1,1 +1,1 @@
-"""OpenScene-format reading, camera preprocessing and the synthetic driving world."""
+"""OpenScene-format reading and camera preprocessing (the synthetic world is ``navsim_wajepa.world``)."""

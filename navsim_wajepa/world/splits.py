@@ -1,0 +1,137 @@
+"""The NAVSIM split and scene-filter configs (yaml) of a written world, and ``WorldInfo``:
+what ``write_world`` wrote and how to point NAVSIM at it."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence, Tuple
+
+# --------------------------------------------------------------------------------------------
+# NAVSIM configs
+# --------------------------------------------------------------------------------------------
+
+
+def _q(value: str) -> str:
+    return "'" + str(value).replace("'", "''") + "'"
+
+
+def _yaml_list(key: str, items: Optional[Sequence[str]]) -> str:
+    if items is None:
+        return f"{key}: null\n"
+    if not items:
+        return f"{key}: []\n"
+    return f"{key}:\n" + "".join(f"  - {_q(i)}\n" for i in items)
+
+
+def scene_filter_yaml(log_names: Sequence[str], num_future: int, tokens=None, synthetic_tokens=None) -> str:
+    text = (
+        "# written by `wajepa make-world` (navsim_wajepa.data.synthetic)\n"
+        "_target_: navsim.common.dataclasses.SceneFilter\n_convert_: 'all'\n"
+        f"num_history_frames: 4\nnum_future_frames: {num_future}\nframe_interval: 1\nhas_route: true\nmax_scenes: null\n"
+    )
+    text += _yaml_list("log_names", list(log_names)) + _yaml_list("tokens", tokens)
+    if synthetic_tokens is not None:
+        text += "include_synthetic_scenes: true\n"
+        text += _yaml_list("synthetic_scene_tokens", synthetic_tokens)
+        text += _yaml_list("reactive_synthetic_initial_tokens", synthetic_tokens)
+    return text
+
+
+def split_yaml(filter_name: str, data_split: str, mapping: Optional[List[list]] = None) -> str:
+    text = f"# written by `wajepa make-world` (navsim_wajepa.data.synthetic)\ndefaults:\n  - scene_filter: {filter_name}\n\ndata_split: {data_split}\n"
+    if mapping is not None:
+        text += "reactive_all_mapping:\n"
+        for now, prev, pairs in mapping:
+            text += f"- - {_q(now)}\n  - {_q(prev)}\n  -"
+            for k, (s_now, s_prev) in enumerate(pairs):
+                text += f"{' ' if k == 0 else '    '}- - {_q(s_now)}\n      - {_q(s_prev)}\n"
+    return text
+
+
+@dataclass
+class WorldInfo:
+    """What ``write_world`` wrote, and how to point NAVSIM at it."""
+
+    out_dir: Path
+    split: str
+    log_names: List[str]
+    map_locations: Dict[str, str]
+    frame_tokens: Dict[str, List[str]]
+    num_frames: int
+    image_size: Tuple[int, int]
+    maps_written: bool
+    split_config: str
+    two_stage_config: Optional[str] = None
+    two_stage_mapping: List[list] = field(default_factory=list)
+    synthetic_scene_tokens: List[str] = field(default_factory=list)
+
+    @property
+    def logs_dir(self) -> Path:
+        return self.out_dir / "navsim_logs" / self.split
+
+    @property
+    def sensor_dir(self) -> Path:
+        return self.out_dir / "sensor_blobs" / self.split
+
+    @property
+    def world_dir(self) -> Path:
+        return self.out_dir / "synthetic_world" / self.split
+
+    @property
+    def maps_root(self) -> Path:
+        return self.out_dir / "maps"
+
+    @property
+    def config_dir(self) -> Path:
+        return self.out_dir / "navsim_config"
+
+    @property
+    def two_stage_dir(self) -> Path:
+        return self.out_dir / f"{self.split}_two_stage"
+
+    def environment(self) -> Dict[str, str]:
+        return {
+            "OPENSCENE_DATA_ROOT": str(self.out_dir),
+            "NUPLAN_MAPS_ROOT": str(self.maps_root),
+            "NAVSIM_EXP_ROOT": str(self.out_dir / "exp"),
+        }
+
+    def hydra_searchpath(self) -> str:
+        return f"hydra.searchpath=[pkg://navsim.planning.script.config.common,file://{self.config_dir}]"
+
+    def navsim_commands(self, agent: str = "constant_velocity_agent") -> List[str]:
+        script = "python $NAVSIM_DEVKIT_ROOT/navsim/planning/script"
+        sp = f"'{self.hydra_searchpath()}'"
+        cpu = ("trainer.params.accelerator=cpu trainer.params.strategy=auto trainer.params.precision=32 "
+               "dataloader.params.num_workers=0 dataloader.params.prefetch_factor=null")
+        split = f"train_test_split={self.split_config}"
+        # NAVSIM intersects the split's logs with cfg.train_logs / cfg.val_logs (its navtrain
+        # log lists), so training on the synthetic logs must name them.
+        names = sorted(self.log_names)
+        train_names, val_names = (names[:-1], names[-1:]) if len(names) > 1 else (names, names)
+        logs = f"'train_logs=[{','.join(train_names)}]' 'val_logs=[{','.join(val_names)}]'"
+        cmds = [
+            f"{script}/run_dataset_caching.py {split} {sp} agent=ego_status_mlp_agent experiment_name=synthetic_dataset_caching worker=sequential",
+            f"{script}/run_training.py {split} {sp} agent=ego_status_mlp_agent experiment_name=synthetic_training {logs} trainer.params.max_epochs=1 {cpu}",
+            f"{script}/run_metric_caching.py {split} {sp} metric_cache_path=$NAVSIM_EXP_ROOT/metric_cache_{self.split} worker=sequential",
+            f"{script}/run_pdm_score_one_stage.py {split} {sp} agent={agent} experiment_name=synthetic_{agent} "
+            f"metric_cache_path=$NAVSIM_EXP_ROOT/metric_cache_{self.split} worker=sequential",
+        ]
+        if self.two_stage_config:
+            two = (f"train_test_split={self.two_stage_config} {sp} synthetic_sensor_path={self.two_stage_dir / 'sensor_blobs'} "
+                   f"synthetic_scenes_path={self.two_stage_dir / 'synthetic_scene_pickles'} metric_cache_path=$NAVSIM_EXP_ROOT/metric_cache_{self.split}_two_stage")
+            cmds += [
+                f"{script}/run_metric_caching.py {two} worker=sequential",
+                f"{script}/run_pdm_score.py {two} agent={agent} experiment_name=synthetic_two_stage_{agent} worker=sequential",
+            ]
+        return cmds
+
+    def instructions(self) -> str:
+        lines = [f"Synthetic world '{self.split}': {len(self.log_names)} logs x {self.num_frames} frames in {self.out_dir}", ""]
+        lines += [f"export {k}={v}" for k, v in self.environment().items()]
+        lines += ["export NAVSIM_DEVKIT_ROOT=/path/to/navsim   # your NAVSIM checkout", ""]
+        if not self.maps_written:
+            lines += ["# no maps were written (install geopandas: pip install 'navsim-wajepa[maps]'); only AgentInput", "# loading works without maps, the commands below need them.", ""]
+        lines += [c + "\n" for c in self.navsim_commands()]
+        return "\n".join(lines)
