@@ -26,7 +26,7 @@ def _yaml_list(key: str, items: Optional[Sequence[str]]) -> str:
 
 def scene_filter_yaml(log_names: Sequence[str], num_future: int, tokens=None, synthetic_tokens=None) -> str:
     text = (
-        "# written by `wajepa make-world` (navsim_wajepa.data.synthetic)\n"
+        "# written by `wajepa make-world` (navsim_wajepa.world)\n"
         "_target_: navsim.common.dataclasses.SceneFilter\n_convert_: 'all'\n"
         f"num_history_frames: 4\nnum_future_frames: {num_future}\nframe_interval: 1\nhas_route: true\nmax_scenes: null\n"
     )
@@ -39,7 +39,7 @@ def scene_filter_yaml(log_names: Sequence[str], num_future: int, tokens=None, sy
 
 
 def split_yaml(filter_name: str, data_split: str, mapping: Optional[List[list]] = None) -> str:
-    text = f"# written by `wajepa make-world` (navsim_wajepa.data.synthetic)\ndefaults:\n  - scene_filter: {filter_name}\n\ndata_split: {data_split}\n"
+    text = f"# written by `wajepa make-world` (navsim_wajepa.world)\ndefaults:\n  - scene_filter: {filter_name}\n\ndata_split: {data_split}\n"
     if mapping is not None:
         text += "reactive_all_mapping:\n"
         for now, prev, pairs in mapping:
