@@ -10,7 +10,9 @@ and parked cars, renders all 8 OpenScene pinhole cameras (``render.py``) and wri
 - ``OUT/navsim_logs/<split>/<log>.pkl``: the list of frame dicts NAVSIM reads (2 Hz, µs);
 - ``OUT/sensor_blobs/<split>/<log>/CAM_*/<token>.jpg`` and ``MergedPointCloud/<token>.pcd``;
 - ``OUT/synthetic_world/<split>/<log>.pkl``: the road network, the ego track and the
-  drivable area (shapely WKB, global coordinates) - the ground truth of the world;
+  drivable area (shapely WKB, global coordinates) - the ground truth of the world - and the
+  situation tag of every scene (``situations.py``); ``situations.json`` beside them lists the
+  tags of the whole split by scene token;
 - ``OUT/maps/``: nuPlan GPKG maps of the same roads (``maps.py``), for all four locations;
 - ``OUT/navsim_config/train_test_split/``: NAVSIM split and scene-filter configs;
 - with ``two_stage``: second-stage synthetic scenes (``Scene.save_to_disk`` format).
@@ -23,9 +25,14 @@ Every pickle goes through ``write_portable_pickle`` (``navsim_wajepa.fileio``): 
 ``numpy._core`` / ``numpy.core`` module, so a world made under numpy 2 loads in NAVSIM's
 numpy-1 environment (as OpenScene does).
 
+Scenario mixes (``scenarios.py``): ``default`` (the NAVSIM smoke benchmark) and ``vision`` (most
+scenes set by what only the cameras show: red lights, a stationary truck in the lane, crossing
+pedestrians, a braking lead vehicle, curves).
+
 Modules: ``geometry`` (polyline, curve and box-clearance helpers), ``network`` (road network
 records and procedural generation), ``traffic`` (lane paths, the IDM driver, traffic lights,
-ego and traffic simulation), ``render`` (camera rig, renderer, lidar), ``logs`` (one log's
+ego and traffic simulation), ``scenarios`` (the mixes), ``incidents`` (obstacles and crossing
+pedestrians of the vision mix), ``situations`` (scene tags), ``render`` (camera rig, renderer, lidar), ``logs`` (one log's
 world, its frame dicts, sensors and world record), ``two_stage`` (second-stage scenes),
 ``splits`` (NAVSIM configs, ``WorldInfo``), ``maps`` (nuPlan GPKG maps), ``locations`` (map
 locations and their CRS) and ``write`` (``write_world``, ``make_world_cli``). The ego vehicle's
@@ -37,6 +44,8 @@ from __future__ import annotations
 from navsim_wajepa.world.locations import LOCATION_CRS, NUPLAN_MAP_LOCATIONS
 from navsim_wajepa.world.logs import load_world_geometry
 from navsim_wajepa.world.render import OPENSCENE_CAMERA_NAMES
+from navsim_wajepa.world.scenarios import SCENARIO_MIXES, ScenarioMix, scenario_mix
+from navsim_wajepa.world.situations import SITUATIONS, VISION_SITUATIONS
 from navsim_wajepa.world.splits import WorldInfo
 from navsim_wajepa.world.write import make_world_cli, write_world
 
@@ -48,4 +57,9 @@ __all__ = [
     "write_world",
     "make_world_cli",
     "load_world_geometry",
+    "SCENARIO_MIXES",
+    "ScenarioMix",
+    "scenario_mix",
+    "SITUATIONS",
+    "VISION_SITUATIONS",
 ]

@@ -19,6 +19,7 @@ from shapely import wkb as shapely_wkb
 from shapely.affinity import translate
 
 from navsim_wajepa.world.geometry import offset_polyline, wrap_angle
+from navsim_wajepa.world.incidents import add_incidents
 from navsim_wajepa.world.locations import DRIVING_LOCATIONS, LOCATION_CRS
 from navsim_wajepa.world.network import (
     CROSSWALK_SETBACK,
@@ -48,6 +49,8 @@ from navsim_wajepa.world.render import (
     lidar_rays,
     simulate_lidar,
 )
+from navsim_wajepa.world.scenarios import BRAKE_LIGHT_DECEL, SCENARIO_MIXES, ScenarioMix
+from navsim_wajepa.world.situations import log_situations
 from navsim_wajepa.world.traffic import (
     FRAME_INTERVAL_S,
     SIM_DT,
@@ -100,6 +103,7 @@ class LogWorld:
     lights: TrafficLights
     static_boxes: BoxSet
     light_heads: List[Tuple[int, int, np.ndarray, float]]  # (junction, phase, centre xyz, yaw)
+    mix: ScenarioMix = SCENARIO_MIXES["default"]
 
     @property
     def frame_tokens(self) -> List[str]:
@@ -112,8 +116,10 @@ def _cell_of(split: str, log_index: int) -> int:
     return (zlib.crc32(split.encode("utf8")) % 16) * MAX_LOGS_PER_SPLIT + log_index
 
 
-def build_log_world(split: str, log_index: int, seed: int, num_frames: int) -> LogWorld:
+def build_log_world(split: str, log_index: int, seed: int, num_frames: int,
+                    mix: ScenarioMix = SCENARIO_MIXES["default"]) -> LogWorld:
     rng = np.random.default_rng([int(seed), int(log_index), 7919])
+    scenario_rng = np.random.default_rng([int(seed), int(log_index), 104729])  # what the mix adds: own stream
     log_name = f"synthetic_{split}_s{seed}_{log_index:04d}"
     location = DRIVING_LOCATIONS[(log_index + seed) % len(DRIVING_LOCATIONS)]
     cell = _cell_of(split, log_index)
@@ -121,16 +127,20 @@ def build_log_world(split: str, log_index: int, seed: int, num_frames: int) -> L
     origin = np.array([base_e + (cell % CELL_GRID) * CELL_SIZE_M, base_n + (cell // CELL_GRID) * CELL_SIZE_M])
     id_base = (cell + 1) * 100_000
     start_offset = 45.0
-    net, route = generate_network(rng, id_base, _route_length_needed(num_frames, start_offset))
+    net, route = generate_network(rng, id_base, _route_length_needed(num_frames, start_offset),
+                                  curve_counts=mix.curve_counts, curve_angle_deg=mix.curve_angle_deg,
+                                  curve_length_per_rad=mix.curve_length_per_rad)
     num_steps = (num_frames - 1) * STEPS_PER_FRAME
-    ego, lead, lights = simulate_ego(net, route, rng, num_steps, start_offset)
-    tracks = simulate_traffic(net, rng, ego, lights, lead, num_steps)
+    sim = add_incidents(simulate_ego(net, route, rng, num_steps, start_offset, mix, scenario_rng), scenario_rng, mix)
+    ego, lead, lights = sim.ego, sim.lead, sim.lights
+    tracks = simulate_traffic(net, rng, ego, lights, lead, num_steps, sim.incident_tracks, mix.brake_lights)
     extent = np.abs(np.concatenate([ego.xy] + [j.centre[None] for j in net.junctions.values()])).max()
     if extent > CELL_SIZE_M / 2 - 300:
         raise ValueError(f"log {log_name}: the world ({extent:.0f} m) does not fit its {CELL_SIZE_M:.0f} m cell; use fewer frames")
     static_boxes, light_heads = _static_scenery(net)
     start_us = 1_622_000_000_000_000 + (int(seed) % 365) * 86_400_000_000 + log_index * 3_600_000_000
-    return LogWorld(log_name, split, location, origin, id_base, start_us, num_frames, net, route, ego, tracks, lights, static_boxes, light_heads)
+    return LogWorld(log_name, split, location, origin, id_base, start_us, num_frames, net, route, ego, tracks, lights, static_boxes,
+                    light_heads, mix)
 
 
 def _static_scenery(net: RoadNetwork) -> Tuple[BoxSet, List[Tuple[int, int, np.ndarray, float]]]:
@@ -194,6 +204,14 @@ def _paint_layers(net: RoadNetwork) -> List[object]:
             for off in np.arange(-arm.half_width + 0.5, arm.half_width - 0.2, 1.2):
                 q = e + lateral * off
                 items.append(PaintPolygon(SURFACE_WHITE, np.array([q - d * c1, q - d * c1 + lateral * 0.6, q - d * c0 + lateral * 0.6, q - d * c0])))
+    for centre, along, half_width in net.midblock_crosswalks.values():
+        lateral = np.array([-along[1], along[0]])
+        items.append(PaintPolygon(SURFACE_ROAD, np.array([centre + s * along * 1.6 + t * lateral * half_width
+                                                           for s, t in ((-1, -1), (1, -1), (1, 1), (-1, 1))])))
+        for off in np.arange(-half_width + 0.5, half_width - 0.2, 1.2):
+            q = centre + lateral * off
+            items.append(PaintPolygon(SURFACE_WHITE, np.array([q - along * 1.4, q - along * 1.4 + lateral * 0.6,
+                                                               q + along * 1.4 + lateral * 0.6, q + along * 1.4])))
     for p in net.stop_lines.values():
         items.append(PaintPolygon(SURFACE_WHITE, np.asarray(p.exterior.coords)))
     for lot in net.carparks.values():
@@ -218,7 +236,8 @@ def _light_head_boxes(world: LogWorld, t: float) -> BoxSet:
         colours.append([235, 30, 30] if red else [40, 225, 70])
         yaws.append(yaw)
     n = len(centres)
-    return BoxSet(np.array(centres), np.tile([0.45, 0.45, 1.1], (n, 1)), np.array(yaws), np.array(colours, np.uint8), np.full(n, BOX_PLAIN))
+    size = np.array(world.mix.signal_head_size, dtype=float)
+    return BoxSet(np.array(centres), np.tile(size, (n, 1)), np.array(yaws), np.array(colours, np.uint8), np.full(n, BOX_PLAIN))
 
 
 def _object_boxes(world: LogWorld, step: int) -> BoxSet:
@@ -227,7 +246,20 @@ def _object_boxes(world: LogWorld, step: int) -> BoxSet:
         return BoxSet.empty()
     centre = np.array([[t.xy[step, 0], t.xy[step, 1], t.size[2] / 2] for t in sel])
     kind = np.array([BOX_VEHICLE if t.name == "vehicle" else BOX_PLAIN for t in sel])
-    return BoxSet(centre, np.array([t.size for t in sel]), np.array([t.heading[step] for t in sel]), np.array([t.colour for t in sel], np.uint8), kind)
+    boxes = BoxSet(centre, np.array([t.size for t in sel]), np.array([t.heading[step] for t in sel]), np.array([t.colour for t in sel], np.uint8), kind)
+    braking = [t for t in sel if world.mix.brake_lights and t.accel is not None and t.accel[step] < -BRAKE_LIGHT_DECEL]
+    return BoxSet.concat([boxes, _brake_light_boxes(braking, step)]) if braking else boxes
+
+
+def _brake_light_boxes(tracks: Sequence[Track], step: int) -> BoxSet:
+    """A bright red bar across the rear of each braking vehicle, at tail-light height."""
+    heading = np.array([t.heading[step] for t in tracks])
+    back = np.stack([np.cos(heading), np.sin(heading)], axis=1) * np.array([[t.size[0] / 2 + 0.03] for t in tracks])
+    xy = np.array([t.xy[step] for t in tracks]) - back
+    centre = np.concatenate([xy, np.array([[min(1.0, 0.6 * t.size[2])] for t in tracks])], axis=1)
+    size = np.array([[0.08, 0.92 * t.size[1], 0.3] for t in tracks])
+    n = len(tracks)
+    return BoxSet(centre, size, heading, np.tile(np.array([255, 25, 25], np.uint8), (n, 1)), np.full(n, BOX_PLAIN))
 
 
 def _yaw_quaternion(yaw: float) -> np.ndarray:
@@ -438,6 +470,8 @@ def world_record(world: LogWorld) -> Dict[str, object]:
             "lane_fids": [int(f) for f in ego.path.lane_fids],
         },
         "frame_tokens": world.frame_tokens,
+        "scenario_mix": world.mix.name,
+        "situations": log_situations(world.net, ego, world.frame_tokens, world.tracks),
     }
 
 

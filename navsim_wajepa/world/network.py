@@ -139,6 +139,15 @@ class RoadNetwork:
     parking_slots: List[Tuple[np.ndarray, float]] = field(default_factory=list)
     generic_areas: Dict[int, Polygon] = field(default_factory=dict)
     buildings: List[BuildingRecord] = field(default_factory=list)
+    # zebra crossings between junctions (scenario incidents): fid -> (centre, unit direction along the
+    # road, half width of the road); their polygons are in ``crosswalks`` too
+    midblock_crosswalks: Dict[int, Tuple[np.ndarray, np.ndarray, float]] = field(default_factory=dict)
+
+    def new_fid(self) -> int:
+        """An id above every id of the network (for objects added after it was built)."""
+        ids = [*self.lanes, *self.groups, *self.boundaries, *self.roads, *self.junctions, *self.stop_lines,
+               *self.crosswalks, *self.walkways, *self.carparks, *self.generic_areas]
+        return max(ids) + 1
 
     def drivable_area(self):
         """Union of road segments, intersections, generic drivable areas and car parks
@@ -302,14 +311,21 @@ def _finalize_junction(builder: _NetworkBuilder, junction: JunctionRecord) -> No
 # --------------------------------------------------------------------------------------------
 
 
-def _sample_road_shape(rng: np.random.Generator, length: float, allow_curves: bool, ds: float = 0.5) -> np.ndarray:
+CURVE_COUNTS = (0, 1, 1, 2)  # curves per road, drawn uniformly
+CURVE_ANGLE_DEG = (15.0, 70.0)
+CURVE_LENGTH_PER_RAD = (120.0, 220.0)  # m of road per radian of turn (the bump profile's min radius is half)
+
+
+def _sample_road_shape(rng: np.random.Generator, length: float, allow_curves: bool, ds: float = 0.5,
+                       curve_counts: Sequence[int] = CURVE_COUNTS, curve_angle_deg: Tuple[float, float] = CURVE_ANGLE_DEG,
+                       curve_length_per_rad: Tuple[float, float] = CURVE_LENGTH_PER_RAD) -> np.ndarray:
     """Curvature profile of a road: straight - [curve] - straight - [curve] - straight (>= 25 m)."""
     pieces = []
     remaining = length
-    n_curves = 0 if not allow_curves else int(rng.choice([0, 1, 1, 2]))
+    n_curves = 0 if not allow_curves else int(rng.choice(list(curve_counts)))
     for _ in range(n_curves):
-        angle = np.deg2rad(rng.uniform(15, 70)) * rng.choice([-1.0, 1.0])
-        curve_len = abs(angle) * rng.uniform(120.0, 220.0)  # min radius = len / (2 angle) >= 60 m
+        angle = np.deg2rad(rng.uniform(*curve_angle_deg)) * rng.choice([-1.0, 1.0])
+        curve_len = abs(angle) * rng.uniform(*curve_length_per_rad)  # min radius = len / (2 angle): >= 60 m by default
         if curve_len > remaining - 40:
             break
         lead = rng.uniform(10.0, max(10.0, (remaining - curve_len - 25.0) / 2))
@@ -320,18 +336,22 @@ def _sample_road_shape(rng: np.random.Generator, length: float, allow_curves: bo
     return np.concatenate(pieces)
 
 
-def generate_network(rng: np.random.Generator, id_base: int, route_length: float) -> Tuple[RoadNetwork, List[int]]:
+def generate_network(rng: np.random.Generator, id_base: int, route_length: float,
+                     curve_counts: Sequence[int] = CURVE_COUNTS, curve_angle_deg: Tuple[float, float] = CURVE_ANGLE_DEG,
+                     curve_length_per_rad: Tuple[float, float] = CURVE_LENGTH_PER_RAD) -> Tuple[RoadNetwork, List[int]]:
     """Build a network whose route (roads and junction maneuvers) is at least ``route_length``
     long. Returns the network and the route as the ordered list of lane-group fids (roadblocks
-    and roadblock connectors) of the ego's direction."""
+    and roadblock connectors) of the ego's direction. ``curve_counts`` and ``curve_angle_deg``
+    and ``curve_length_per_rad`` shape the roads' curves (``_sample_road_shape``)."""
+    curves = (curve_counts, curve_angle_deg, curve_length_per_rad)
     for _attempt in range(12):
-        result = _try_generate_network(rng, id_base, route_length)
+        result = _try_generate_network(rng, id_base, route_length, curves)
         if result is not None:
             return result
     raise RuntimeError("could not lay out a non-overlapping synthetic road network (12 attempts)")
 
 
-def _try_generate_network(rng: np.random.Generator, id_base: int, route_length: float):
+def _try_generate_network(rng: np.random.Generator, id_base: int, route_length: float, curves: tuple):
     builder = _NetworkBuilder(id_base)
     position, heading = np.zeros(2), float(rng.uniform(-np.pi, np.pi))
     total = 0.0
@@ -345,7 +365,8 @@ def _try_generate_network(rng: np.random.Generator, id_base: int, route_length: 
         limit = float(rng.choice(SPEED_LIMITS, p=[0.15, 0.3, 0.35, 0.2]))
         for tries in range(25):
             length = rng.uniform(110.0, 190.0) if first else rng.uniform(70.0, 170.0)
-            kappa = _sample_road_shape(rng, length, allow_curves=tries < 18)
+            kappa = _sample_road_shape(rng, length, allow_curves=tries < 18, curve_counts=curves[0],
+                                       curve_angle_deg=curves[1], curve_length_per_rad=curves[2])
             ref, heads = integrate_curvature(position, heading, kappa, 0.5)
             ignore = [pending_junction.fid] if pending_junction is not None else []
             if not builder.blocked(_corridor(ref, num_lanes * LANE_WIDTH), ignore):

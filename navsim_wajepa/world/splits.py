@@ -65,6 +65,8 @@ class WorldInfo:
     two_stage_config: Optional[str] = None
     two_stage_mapping: List[list] = field(default_factory=list)
     synthetic_scene_tokens: List[str] = field(default_factory=list)
+    scenario_mix: str = "default"
+    situation_shares: Dict[str, float] = field(default_factory=dict)  # share of scenes per situation tag
 
     @property
     def logs_dir(self) -> Path:
@@ -128,7 +130,12 @@ class WorldInfo:
         return cmds
 
     def instructions(self) -> str:
-        lines = [f"Synthetic world '{self.split}': {len(self.log_names)} logs x {self.num_frames} frames in {self.out_dir}", ""]
+        lines = [f"Synthetic world '{self.split}': {len(self.log_names)} logs x {self.num_frames} frames in {self.out_dir}"]
+        if self.situation_shares:
+            shares = ", ".join(f"{k} {v:.0%}" for k, v in self.situation_shares.items() if v > 0 and k != "vision")
+            lines.append(f"scenario mix '{self.scenario_mix}': {shares}; cue only in the cameras: "
+                         f"{self.situation_shares.get('vision', 0.0):.0%} of scenes (tags in {self.world_dir / 'situations.json'})")
+        lines += [""]
         lines += [f"export {k}={v}" for k, v in self.environment().items()]
         lines += ["export NAVSIM_DEVKIT_ROOT=/path/to/navsim   # your NAVSIM checkout", ""]
         if not self.maps_written:

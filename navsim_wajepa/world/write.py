@@ -6,6 +6,7 @@ the ``wajepa make-world`` command."""
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import pickle
 import shutil
@@ -13,10 +14,12 @@ import tempfile
 from pathlib import Path
 from typing import List, Optional, Sequence, Tuple
 
-from navsim_wajepa.fileio import write_portable_pickle
+from navsim_wajepa.fileio import atomic_write_text, write_portable_pickle
 from navsim_wajepa.world.logs import build_log_world, make_renderer, render_log, world_record
 from navsim_wajepa.world.maps import write_maps
 from navsim_wajepa.world.render import camera_rig
+from navsim_wajepa.world.scenarios import SCENARIO_MIXES, scenario_mix
+from navsim_wajepa.world.situations import situation_shares
 from navsim_wajepa.world.splits import WorldInfo, scene_filter_yaml, split_yaml
 from navsim_wajepa.world.two_stage import TWO_STAGE_NUM_FUTURE, two_stage_for_log
 
@@ -62,12 +65,16 @@ def write_world(
     write_lidar: bool = True,
     jpeg_quality: int = 90,
     progress: bool = False,
+    scenarios: str = "default",
 ) -> WorldInfo:
     """Write a synthetic OpenScene-format world (see the ``navsim_wajepa.world`` docstring for the layout).
 
     ``maps=None`` writes nuPlan GPKG maps when geopandas is installed. Regenerating a split
-    replaces it; maps always cover every split present in ``out_dir``.
+    replaces it; maps always cover every split present in ``out_dir``. ``scenarios`` names the
+    scenario mix (``world.scenarios``: ``default`` or ``vision``); every scene's situation tag is
+    written with the world (``synthetic_world/<split>/situations.json`` and each log's record).
     """
+    mix = scenario_mix(scenarios)
     if not split or not all(ch.isalnum() or ch in "_-" for ch in split):
         raise ValueError(f"split must be a non-empty name of letters, digits, '_' or '-', got {split!r}")
     if num_logs < 1:
@@ -99,7 +106,7 @@ def write_world(
         mapping, stage_one, synthetic = [], [], []
         rig = camera_rig(image_size)
         for i in range(num_logs):
-            world = build_log_world(split, i, seed, num_frames)
+            world = build_log_world(split, i, seed, num_frames, mix)
             bar = _progress_bar(world.log_name, num_frames, progress)
             renderer = make_renderer(world, rig)
             frames = render_log(world, renderer, sensor_dir, write_lidar, jpeg_quality, bar)
@@ -119,11 +126,16 @@ def write_world(
             locations[world.log_name] = world.location
             frame_tokens[world.log_name] = world.frame_tokens
             del world, renderer, frames
+        situations = {e["token"]: {"log": r["log_name"], **{k: e[k] for k in ("frame", "tag", "tags", "responding_now")}}
+                      for r in records for e in r["situations"]}
+        summary = {"scenario_mix": mix.name, "num_scenes": len(situations),
+                   "shares": situation_shares(list(situations.values())), "scenes": situations}
+        atomic_write_text(world_dir / "situations.json", json.dumps(summary, indent=1) + "\n")
         if maps_on:
             others = []
             for other_dir in sorted((out / "synthetic_world").glob("*")) if (out / "synthetic_world").is_dir() else []:
                 if other_dir.name != split and other_dir.is_dir():
-                    for path in sorted(other_dir.glob("*.pkl")):
+                    for path in sorted(other_dir.glob("*.pkl")):  # the log records (not situations.json)
                         with open(path, "rb") as fh:
                             others.append(pickle.load(fh))
             write_maps(tmp / "maps", others + records)
@@ -151,7 +163,7 @@ def write_world(
         shutil.rmtree(tmp, ignore_errors=True)
     return WorldInfo(
         out, split, log_names, locations, frame_tokens, num_frames, image_size, maps_on, split_config,
-        two_config if two_stage else None, mapping, synthetic,
+        two_config if two_stage else None, mapping, synthetic, scenario_mix=mix.name, situation_shares=summary["shares"],
     )
 
 
@@ -183,10 +195,13 @@ def make_world_cli(argv: List[str]) -> int:
     parser.add_argument("--no-maps", dest="maps", action="store_false")
     parser.add_argument("--two-stage", action="store_true", help="also write second-stage synthetic scenes and a two-stage split")
     parser.add_argument("--no-lidar", action="store_true", help="do not write MergedPointCloud .pcd files")
+    parser.add_argument("--scenarios", choices=sorted(SCENARIO_MIXES), default="default",
+                        help="scenario mix: default (NAVSIM smoke benchmark) or vision (most scenes set by what only the "
+                             "cameras show: red lights, obstacles, crossing pedestrians, braking lead vehicles, curves)")
     args = parser.parse_args(argv)
     info = write_world(
         args.out, split=args.split, num_logs=args.logs, num_frames=args.frames, seed=args.seed, image_size=args.image_size,
-        maps=args.maps, two_stage=args.two_stage, write_lidar=not args.no_lidar, progress=True,
+        maps=args.maps, two_stage=args.two_stage, write_lidar=not args.no_lidar, progress=True, scenarios=args.scenarios,
     )
     print(info.instructions())
     return 0
