@@ -269,3 +269,38 @@ def test_optimizer_uses_the_papers_learning_rates_and_weight_decay():
     lrs = {g["name"]: (g["initial_lr"], g["weight_decay"]) for g in opt.param_groups}
     assert lrs["encoder"] == (1e-5, 0.04) and lrs["scene_projector"] == (1e-4, 0.04)
     assert lrs["predictor"] == (1.5e-4, 0.04) and lrs["encoder_no_decay"][1] == 0.0
+
+
+@pytest.mark.parametrize("overrides,stage1_source", [
+    ({}, "predictor"),
+    ({"causal_context": True}, "predictor"),
+    ({"future_objective": "regression"}, "predictor"),
+    ({"stage2_design": "cascaded"}, "cascade_future"),  # the separate future predictor is Stage 1's
+    ({"stage2_design": "cascaded", "future_objective": "none"}, None),  # action only: the encoders alone
+])
+def test_a_stage1_checkpoint_initialises_every_stage2_design(tmp_path, overrides, stage1_source):
+    import dataclasses
+
+    from navsim_wajepa.model.wajepa import WAJEPA
+
+    agent_cfg = tiny_agent_config(**overrides)
+    model_cfg = agent_cfg.model_config()
+    stage1_cfg = dataclasses.replace(model_cfg, stage=1, stage2_design="joint", future_objective=(
+        "flow" if model_cfg.future_objective == "none" else model_cfg.future_objective))
+    torch.manual_seed(1)
+    stage1 = WAJEPA(stage1_cfg)
+    with torch.no_grad():
+        for p in stage1.parameters():
+            p.add_(torch.randn_like(p))
+    ckpt = tmp_path / "stage1.ckpt"
+    torch.save({"state_dict": {f"model.{k}": v for k, v in stage1.state_dict().items()}}, ckpt)
+    agent = WAJEPAAgent(SAMPLING, dataclasses.replace(agent_cfg, stage1_checkpoint=str(ckpt)))
+    torch.testing.assert_close(agent.model.encoder.backbone.blocks[0].attn.qkv.weight,
+                               stage1.encoder.backbone.blocks[0].attn.qkv.weight)
+    if agent.model.target_encoder is not None:  # built only when Stage 2 has a future objective
+        torch.testing.assert_close(agent.model.target_encoder.patch_embed.proj.weight,
+                                   stage1.target_encoder.patch_embed.proj.weight)
+    if stage1_source is not None:
+        loaded = getattr(agent.model, stage1_source)
+        torch.testing.assert_close(loaded.blocks[0].future.qkv.weight, stage1.predictor.blocks[0].future.qkv.weight)
+        torch.testing.assert_close(loaded.scene_projector.weight, stage1.predictor.scene_projector.weight)

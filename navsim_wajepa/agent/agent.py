@@ -221,18 +221,27 @@ class WAJEPAAgent(AbstractAgent):
 def load_stage1_into(model: WAJEPA, path: str) -> None:
     """Initialise a Stage-2 model from a ``wajepa pretrain`` checkpoint (keys ``model.*``).
 
-    Everything Stage 1 trained must match (encoder, target encoder, mask token, predictor
-    context and future streams); only the Stage-2 action stream is new and stays at its
-    initialisation."""
+    Everything Stage 1 trained must match (encoder, target encoder, mask token, predictor context and
+    future streams); only the Stage-2 action stream is new and stays at its initialisation. In the
+    cascaded ablation the Stage-1 predictor is the separate future predictor (``cascade_future``) and the
+    action predictor is new; without a future objective (action-only cascade) only the encoders are used."""
     _, state = load_lightning_state(path, "model.")
     if model.target_encoder is None:
         state = {k: v for k, v in state.items() if not k.startswith("target_encoder.")}
-    # The keys Stage 1 does not have (the action stream) are exactly those a Stage-1 model of
-    # the same configuration lacks; build one on the meta device to list them.
+    cascaded = model.cfg.stage2_design == "cascaded"
+    if cascaded:
+        # the Stage-1 future predictor feeds the action predictor's context: it becomes cascade_future
+        keep_predictor = model.cascade_future is not None
+        state = {("cascade_future." + k[len("predictor."):] if k.startswith("predictor.") else k): v
+                 for k, v in state.items() if keep_predictor or not k.startswith(("predictor.", "mask_token"))}
+    # The keys Stage 1 does not have (the action stream) are exactly those a Stage-1 model of the same
+    # configuration lacks; build one on the meta device to list them.
     stage1_cfg = dataclasses.replace(model.cfg, stage=1, stage2_design="joint",
                                      future_objective="flow" if model.cfg.future_objective == "none" else model.cfg.future_objective)
     with torch.device("meta"):
         stage1_keys = set(WAJEPA(stage1_cfg, build_target_encoder=False).state_dict())
+    if cascaded:
+        stage1_keys = {"cascade_future." + k[len("predictor."):] if k.startswith("predictor.") else k for k in stage1_keys}
     new_in_stage2 = tuple(k for k in model.state_dict() if k not in stage1_keys and not k.startswith("target_encoder."))
     load_state_strictly(model, state, f"Stage-1 checkpoint {path}", allow_missing=new_in_stage2)
     logger.info("initialised from the Stage-1 checkpoint %s", path)
