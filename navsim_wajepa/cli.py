@@ -19,6 +19,7 @@ COMMANDS: Dict[str, Tuple[str, str]] = {
     "score": ("navsim_wajepa.eval.multiseed:score_cli", "10-seed NAVSIM scoring through NAVSIM's evaluator"),
     "stats": ("navsim_wajepa.eval.stats:stats_cli", "seed statistics of NAVSIM score CSVs"),
     "demo": ("navsim_wajepa.demo:demo_cli", "the whole pipeline on the embedded synthetic world (CPU)"),
+    "study": ("navsim_wajepa.study.run:study_cli", "does it learn from its cameras? the toy-scale study of the paper's claims"),
     "navsim-searchpath": ("navsim_wajepa.agent_configs.searchpath:searchpath_cli", "print the hydra.searchpath override for NAVSIM"),
 }
 

@@ -242,3 +242,26 @@ def test_paper_default_shapes_on_the_meta_device(causal):
     # of full joint attention adds 12 adaLN projections of 768 x 4608, less the last block's MLP).
     n_params = sum(p.numel() for p in model.parameters())
     assert (330e6 < n_params < 350e6) if causal else (365e6 < n_params < 385e6), n_params
+
+
+@pytest.mark.parametrize("conditioning", ["tokens+modulation", "tokens"])
+def test_ego_state_and_history_also_modulate_the_action_stream_by_default(conditioning):
+    """With its ego and history tokens made constant, the action output still depends on the ego state
+    through the action stream's adaLN vector (the default); with tokens alone it no longer does."""
+    cfg = tiny(action_conditioning=conditioning)
+    model = randomized(cfg)
+    with torch.no_grad():
+        for embed in (model.action_ego_embed, model.action_history_embed):
+            embed.fc1.weight.zero_()  # the tokens F_s(s) and F_h(Y_1:H) no longer depend on their inputs
+    x = inputs(cfg)
+    with torch.no_grad():
+        a = model(**x).action
+        b = model(**dict(x, ego_state=x["ego_state"] + 1.0, history_actions=x["history_actions"] - 1.0)).action
+    assert hasattr(model, "action_condition_embed") is (conditioning == "tokens+modulation")
+    assert (not torch.allclose(a, b)) is (conditioning == "tokens+modulation")
+    assert model.cfg.action_conditioning == conditioning
+
+
+def test_unknown_action_conditioning_is_a_clear_error():
+    with pytest.raises(ValueError, match="action_conditioning"):
+        tiny(action_conditioning="adaln")

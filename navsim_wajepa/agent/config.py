@@ -42,6 +42,7 @@ class WAJEPAAgentConfig:
     num_sampling_steps: int = 4
     lambda_future: float = 1.0
     lambda_act: float = 1.0
+    action_conditioning: str = "tokens+modulation"  # tokens+modulation | tokens (ego state and history also modulate the action stream)
     ema_momentum: float = 0.99925
 
     # -- initialisation (applied at construction: NAVSIM never calls initialize() in training)
@@ -112,6 +113,7 @@ class WAJEPAAgentConfig:
             stage2_design=self.stage2_design,
             lambda_future=self.lambda_future,
             lambda_act=self.lambda_act,
+            action_conditioning=self.action_conditioning,
             num_action_steps=8,
             ema_momentum_start=self.ema_momentum,
             ema_momentum_end=self.ema_momentum,

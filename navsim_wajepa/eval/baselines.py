@@ -3,7 +3,8 @@
 - constant velocity: NAVSIM's ``ConstantVelocityAgent`` keeps the current speed straight
   ahead, ``pose_i = ((i + 1) dt |v|, 0, 0)``;
 - ego-status MLP: NAVSIM's ``EgoStatusMLPAgent``, an MLP from the ego status (velocity,
-  acceleration, driving command) to the 8 poses, trained with an L1 loss.
+  acceleration, driving command) to the 8 poses, trained with an L1 loss; the same MLP also takes
+  other inputs (the study gives it the history poses too: WA-JEPA blind's information).
 """
 
 from __future__ import annotations
@@ -38,10 +39,11 @@ class EgoStatusMLP(nn.Module):
 
 def train_ego_mlp(ego_states: Tensor, trajectories: Tensor, steps: int = 500, lr: float = 1e-3,
                   hidden: int = 256, seed: int = 0, batch_size: int = 64) -> EgoStatusMLP:
-    """Fit the ego-status MLP with an L1 loss (as NAVSIM's baseline)."""
+    """Fit the ego-status MLP with an L1 loss (as NAVSIM's baseline) on ``ego_states [N, D]`` (NAVSIM:
+    the 8-dim status; any width is accepted) and ``trajectories [N, 8, 3]``."""
     g = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)
-    model = EgoStatusMLP(hidden=hidden)
+    model = EgoStatusMLP(hidden=hidden, state_dim=int(ego_states.shape[-1]))
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     n = ego_states.shape[0]
     for _ in range(steps):

@@ -19,7 +19,7 @@ NAVSIM scores.
 
 from __future__ import annotations
 
-from typing import Any, Dict, List, Optional, Sequence, Union
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import shapely
@@ -288,3 +288,29 @@ def evaluate_open_loop(
     if predictions.ndim == 4:
         result["per_seed"] = {name: [m[name] for m in per_seed] for name in per_seed[0]}
     return result
+
+
+# --------------------------------------------------------------------------------------
+# Scene geometry of synthetic-world scenes
+# --------------------------------------------------------------------------------------
+
+
+def scene_geometry(scenes: Sequence[Any], world_root: Any, split: str) -> Tuple[List[BoxesPerStep], List[BaseGeometry]]:
+    """Per scene (NAVSIM ``Scene`` objects of a synthetic world, 8 or more future frames; a reader
+    without sensors is enough): the other objects' boxes at each of the 8 future steps in the current
+    ego frame, and the drivable area in the current ego frame (from the world record of its log)."""
+    from ..world import load_world_geometry
+
+    drivable: Dict[str, Any] = {}
+    boxes, polygons = [], []
+    for scene in scenes:
+        nh = scene.scene_metadata.num_history_frames
+        current = scene.frames[nh - 1].ego_status.ego_pose
+        future = np.asarray(scene.get_future_trajectory(8).poses)  # frames nh .. nh+7 in the current frame
+        boxes.append([boxes_to_current_frame(np.asarray(frame.annotations.boxes), pose_in_current)
+                      for frame, pose_in_current in zip(scene.frames[nh:nh + 8], future)])
+        log_name = scene.scene_metadata.log_name
+        if log_name not in drivable:
+            drivable[log_name] = load_world_geometry(world_root, split, log_name)["drivable_area"]
+        polygons.append(world_to_ego_polygon(drivable[log_name], current))
+    return boxes, polygons

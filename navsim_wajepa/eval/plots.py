@@ -115,3 +115,33 @@ def plot_loss_curves(path: Path, curves: Dict[str, Sequence[float]]) -> Path:
     ax.legend()
     ax.grid(alpha=0.3)
     return _save(fig, path)
+
+
+def plot_group_bars(path: Path, summary: Dict[str, Dict[str, Dict[str, Optional[dict]]]], groups: Sequence[str],
+                    metric: str, ylabel: str) -> Path:
+    """Grouped bars: one group per scene set (``groups``), one bar per planner (``summary[planner][group]
+    [metric]`` = seed statistics), with the 95% t-interval over training seeds as error bars."""
+    plt = _pyplot()
+    planners = list(summary)
+    width = 0.8 / max(len(planners), 1)
+    fig, ax = plt.subplots(figsize=(max(8.0, 1.3 * len(groups) * max(1, len(planners)) * 0.35), 4.5))
+    x = np.arange(len(groups))
+    for i, name in enumerate(planners):
+        means, lows, highs = [], [], []
+        for group in groups:
+            stats = summary[name].get(group, {}).get(metric)
+            mean = np.nan if stats is None else stats["mean"]
+            low = stats.get("ci95_low") if stats else None
+            high = stats.get("ci95_high") if stats else None
+            ok = low is not None and np.isfinite(low)
+            means.append(mean)
+            lows.append(mean - low if ok else 0.0)
+            highs.append(high - mean if ok else 0.0)
+        ax.bar(x + (i - (len(planners) - 1) / 2) * width, means, width, yerr=[lows, highs], capsize=2, label=name)
+    ax.set_xticks(x)
+    ax.set_xticklabels(groups, rotation=20)
+    ax.set_ylabel(ylabel)
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    ax.set_title(f"{ylabel} per situation (held-out logs; bars: 95% t-interval over training seeds)")
+    return _save(fig, path)

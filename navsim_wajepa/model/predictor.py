@@ -10,7 +10,9 @@ al. 2024): per-stream normalisation/modulation, fused qkv, output projection and
 - ``future``: the future scene tokens, input ``Linear(z_t) + scene_projector(Z_cond) + pos``,
   adaLN-Zero modulated by the flow time t; output head -> clean latents (x-prediction).
 - ``action`` (Stage 2): T_act = Concat[F_n(Y~_t) (K tokens), F_h(Y_1:H) (1 token), F_s(s)
-  (1 token)], adaLN-Zero modulated by t; output head on the first K tokens -> clean actions.
+  (1 token)], adaLN-Zero modulated by t and (default, ``action_conditioning``) by the ego state and
+  history: its adaLN vector is the time embedding plus an MLP of [Y_1:H, s], as SD3 adds its pooled
+  text vector; output head on the first K tokens -> clean actions.
 
 Attention rules, one ``scaled_dot_product_attention`` per query stream and no attention masks:
 
@@ -51,6 +53,8 @@ from torch import Tensor, nn
 
 # ----------------------------------------------------------------------------- config
 
+ACTION_CONDITIONINGS = ("tokens+modulation", "tokens")
+
 
 @dataclass
 class PredictorConfig:
@@ -76,6 +80,10 @@ class PredictorConfig:
     history_dim: int = 3
     ego_state_dim: int = 8  # velocity 2, acceleration 2, driving command 4 (0: no ego token)
     qk_norm: bool = False  # per-head RMSNorm of q and k (SD3.5)
+    # How the ego state and history reach the action stream: "tokens+modulation" (their tokens, and an MLP
+    # of them added to the action stream's adaLN vector, as SD3 adds its pooled condition to the timestep
+    # embedding) or "tokens" (the tokens alone; see the README's choices for why the default adds both).
+    action_conditioning: str = "tokens+modulation"
     time_frequency_dim: int = 256  # DiT TimestepEmbedder
     time_scale: float = 1000.0  # t in [0, 1] is embedded as t * 1000 (DiT / SD3 timestep range)
 
@@ -98,6 +106,9 @@ class PredictorConfig:
             raise ValueError("PredictorConfig: at least one of future_stream / action_stream must be on")
         if self.action_stream and self.num_action_steps < 1:
             raise ValueError(f"PredictorConfig.num_action_steps must be >= 1, got {self.num_action_steps}")
+        if self.action_conditioning not in ACTION_CONDITIONINGS:
+            raise ValueError(f"PredictorConfig.action_conditioning must be one of {ACTION_CONDITIONINGS}, "
+                             f"got {self.action_conditioning!r}")
 
     @property
     def head_dim(self) -> int:
@@ -320,7 +331,8 @@ class JointBlock(nn.Module):
         return self.context.finish(x_ctx, F.scaled_dot_product_attention(q, k, v)), k, v
 
     def forward(self, c: Tensor, x_fut: Optional[Tensor], x_act: Optional[Tensor], ctx_k: Optional[Tensor] = None,
-                ctx_v: Optional[Tensor] = None, seeds_per_scene: int = 1, x_ctx: Optional[Tensor] = None):
+                ctx_v: Optional[Tensor] = None, seeds_per_scene: int = 1, x_ctx: Optional[Tensor] = None,
+                c_act: Optional[Tensor] = None):
         """Joint step of the streams. Causal mode: pass the context keys/values ``ctx_k, ctx_v``
         (from the cache). Full-joint mode: pass ``x_ctx``; the modulated context queries then attend
         to [context, future, sg(action)]. Returns (x_ctx, x_fut, x_act, (context k, context v))."""
@@ -337,7 +349,7 @@ class JointBlock(nn.Module):
             v_parts.append(v_f)
         num_act = 0
         if self.action is not None:
-            mod_a = self.action.modulation(c)
+            mod_a = self.action.modulation(c if c_act is None else c_act)
             q_a, k_a, v_a = self.action.qkv_heads(x_act, mod_a)
             k_parts.append(k_a)
             v_parts.append(v_a)
@@ -442,6 +454,8 @@ class JointPredictor(nn.Module):
                 self.action_history_embed = Mlp(cfg.history_steps * cfg.history_dim, w, w)
             if cfg.ego_state_dim > 0:  # F_s: MLP of the ego state -> one token
                 self.action_ego_embed = Mlp(cfg.ego_state_dim, w, w)
+            if cfg.action_conditioning == "tokens+modulation":
+                self.action_condition_embed = Mlp(cfg.history_steps * cfg.history_dim + cfg.ego_state_dim, w, w)
             self.action_head = FinalLayer(w, cfg.action_dim)
         self.blocks = nn.ModuleList([JointBlock(cfg, last=i == cfg.depth - 1) for i in range(cfg.depth)])
         self.initialize_weights()
@@ -590,21 +604,24 @@ class JointPredictor(nn.Module):
         c = self.time_embedder(t)
         x_fut = self.embed_future(future_cond, z_t, batch) if cfg.future_stream else None
         x_act = self.embed_actions(y_t, history_actions, ego_state, batch) if cfg.action_stream else None
+        c_act = None
+        if cfg.action_stream and cfg.action_conditioning == "tokens+modulation":
+            c_act = c + self.action_condition_embed(torch.cat([history_actions.flatten(1), ego_state], dim=1).to(c.dtype))
 
         if cache is not None:
             for i, block in enumerate(self.blocks):
-                _, x_fut, x_act, _ = block(c, x_fut, x_act, cache.keys[i], cache.values[i], cache.seeds_per_scene)
+                _, x_fut, x_act, _ = block(c, x_fut, x_act, cache.keys[i], cache.values[i], cache.seeds_per_scene, c_act=c_act)
         else:  # full joint attention: the context stream runs with the others, layer by layer
             x_ctx: Optional[Tensor] = self.embed_context(context)
             keys, values = [], []
             for block in self.blocks:
-                x_ctx, x_fut, x_act, (k, v) = block(c, x_fut, x_act, x_ctx=x_ctx)
+                x_ctx, x_fut, x_act, (k, v) = block(c, x_fut, x_act, x_ctx=x_ctx, c_act=c_act)
                 keys.append(k)
                 values.append(v)
             cache = ContextCache(keys, values, reusable=False)
 
         future = self.future_head(x_fut, c) if cfg.future_stream else None
-        action = self.action_head(x_act[:, : cfg.num_action_steps], c) if cfg.action_stream else None
+        action = self.action_head(x_act[:, : cfg.num_action_steps], c if c_act is None else c_act) if cfg.action_stream else None
         return PredictorOutput(future=future, action=action, context_cache=cache if return_context_kv else None)
 
     def action_parameter_names(self) -> List[str]:

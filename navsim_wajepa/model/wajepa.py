@@ -83,6 +83,7 @@ class WAJEPAConfig:
     action_dim: int = 3
     num_action_steps: int = 8
     ego_state_dim: int = 8
+    action_conditioning: str = "tokens+modulation"  # tokens+modulation | tokens (see PredictorConfig)
     # -- EMA target encoder (V-JEPA 2: constant 0.99925)
     ema_momentum_start: float = 0.99925
     ema_momentum_end: float = 0.99925
@@ -250,6 +251,7 @@ class WAJEPA(nn.Module):
             history_steps=cfg.history_frames,
             history_dim=cfg.action_dim,
             ego_state_dim=cfg.ego_state_dim,
+            action_conditioning=cfg.action_conditioning,
             # Regression and "no future objective" never feed noisy latents Z_t; building the
             # input projection anyway would leave parameters unused (DDP refuses those).
             noisy_future_input=cfg.future_objective == "flow",

@@ -31,6 +31,7 @@ config:
   num_sampling_steps: 4
   lambda_future: 1.0
   lambda_act: 1.0
+  action_conditioning: tokens+modulation   # tokens+modulation | tokens: how ego state and history reach the action stream
   ema_momentum: 0.99925
   # Initialisation: a Stage-1 checkpoint (paper default) or, without one, V-JEPA 2 weights.
   stage1_checkpoint: null

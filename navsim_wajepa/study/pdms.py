@@ -1,0 +1,125 @@
+"""PDMS of the study's planners on the held-out logs, from NAVSIM's own metric caching and one-stage
+scorer (needs the NAVSIM devkit; ``wajepa study --pdms``).
+
+Every planner's trajectories are the ones the open-loop evaluation sampled (the same agents, the same
+seeds). Each (planner, training seed, sampling seed) becomes a NAVSIM submission pickle that NAVSIM's
+``run_pdm_score_one_stage.py`` scores through the replay agent of ``wajepa score``
+(``eval.multiseed.PrecomputedTrajectoryAgent``): NAVSIM does the scene selection, the PDM
+simulation and the scoring; nothing here re-implements a metric. A planner's PDMS is the mean over
+its sampling seeds, with the 95% t-interval over training seeds; per-situation PDMS comes from
+NAVSIM's per-token rows.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any, Dict, List, Sequence
+
+import numpy as np
+import pandas as pd
+
+from ..devkit import Trajectory, TrajectorySampling
+from ..eval.multiseed import (
+    NAVSIM_MAIN_MODULES,
+    build_submission,
+    find_seed_csv,
+    run_navsim_main,
+    scoring_overrides,
+    write_submission,
+)
+from ..eval.stats import seed_statistics
+from ..world import VISION_SITUATIONS
+from .metrics import group_masks
+
+PDMS_PLANNERS = ("cv", "ego_mlp", "ego_history_mlp", "wajepa", "blind")
+METRIC_CACHING_MODULE = "navsim.planning.script.run_metric_caching"
+
+
+def _environment(root: Path) -> None:
+    os.environ.setdefault("OPENSCENE_DATA_ROOT", str(root))
+    os.environ.setdefault("NUPLAN_MAPS_ROOT", str(root / "maps"))
+    os.environ.setdefault("NAVSIM_EXP_ROOT", str(root / "exp"))
+
+
+def _common_overrides(root: Path, split_config: str, metric_cache: Path) -> List[str]:
+    searchpath = f"hydra.searchpath=[pkg://navsim.planning.script.config.common,file://{root / 'navsim_config'}]"
+    return [f"train_test_split={split_config}", searchpath, f"metric_cache_path={metric_cache}", "worker=sequential"]
+
+
+def score_planners(runner, seeds: Sequence[int]) -> Dict[str, Any]:
+    """Metric-cache the held-out split once, then score every planner of ``PDMS_PLANNERS`` that the
+    study ran, for each training seed and each of ``seeds`` (sampling seeds of the stochastic ones)."""
+    from .run import TEST_SPLIT
+
+    root, out = runner.root, runner.out / "pdms"
+    if not (root / "maps").is_dir():
+        raise FileNotFoundError(f"{root} has no nuPlan maps (install geopandas and pyogrio, then rerun the study)")
+    _environment(root)
+    split_config = f"synthetic_{TEST_SPLIT}"
+    metric_cache = out / "metric_cache"
+    common = _common_overrides(root, split_config, metric_cache)
+    if not metric_cache.is_dir():
+        run_navsim_main(METRIC_CACHING_MODULE, common, out / "metric_caching.log", echo=False)
+    sampling = TrajectorySampling(time_horizon=4, interval_length=0.5)
+    tokens = runner.data.test_tokens
+    masks = group_masks(runner.data.test_tags)
+    results: Dict[str, Any] = {}
+    for key in (k for k in PDMS_PLANNERS if k in runner.predictions):
+        runs = []
+        for training_seed, preds in runner.predictions[key].items():
+            chosen = [i for i, s in enumerate(runner.settings.sampling_seeds) if s in seeds] if preds.shape[0] > 1 else [0]
+            per_seed = []
+            for i in chosen:
+                run_dir = out / key / f"training_seed_{training_seed}" / f"sampling_seed_{i}"
+                csv = find_seed_csv(run_dir)
+                if csv is None:
+                    trajectories = {t: Trajectory(preds[i, n].astype(np.float32), sampling) for n, t in enumerate(tokens)}
+                    submission = run_dir / "submission.pkl"
+                    write_submission(submission, build_submission(trajectories, {}))
+                    overrides = scoring_overrides(common, submission, run_dir) + [f"experiment_name=study_{key}"]
+                    run_navsim_main(NAVSIM_MAIN_MODULES["one-stage"], overrides, run_dir / "navsim.log", echo=False)
+                    csv = find_seed_csv(run_dir)
+                per_seed.append(_per_token_scores(csv))
+            runs.append({"training_seed": training_seed, "groups": _group_pdms(per_seed, tokens, masks)})
+        groups = runs[0]["groups"]
+        summary = {g: (asdict(seed_statistics([r["groups"][g] for r in runs])) if groups[g] is not None else None)
+                   for g in groups if g != "num_scored"}
+        results[key] = {"runs": runs, "summary": summary}
+    return {"split": split_config, "sampling_seeds": list(seeds), "planners": results, "table": pdms_table(results, runner)}
+
+
+def _per_token_scores(csv: Path) -> pd.Series:
+    frame = pd.read_csv(csv, dtype={"token": str})
+    frame = frame[frame["valid"].astype(str).str.lower().isin(("true", "1"))]
+    frame = frame[frame["token"].str.fullmatch(r"[0-9a-f]{16}")]  # per-token rows, not the summary row
+    return frame.set_index("token")["score"].astype(float)
+
+
+def _group_pdms(per_seed: Sequence[pd.Series], tokens: Sequence[str], masks) -> Dict[str, Any]:
+    """Per group: mean PDMS over the group's scored tokens, then over sampling seeds."""
+    out: Dict[str, Any] = {}
+    for group, mask in masks.items():
+        wanted = [t for t, m in zip(tokens, mask) if m]
+        values = [s.reindex(wanted).dropna() for s in per_seed]
+        out[group] = float(np.mean([v.mean() for v in values])) if all(len(v) for v in values) else None
+    out["num_scored"] = int(np.mean([len(s) for s in per_seed]))
+    return out
+
+
+def pdms_table(results: Dict[str, Any], runner) -> str:
+    from .protocol import planner
+
+    def cell(stats):
+        if stats is None:
+            return "–"
+        low = stats["ci95_low"]
+        return f"{stats['mean']:.3f}" if low is None or not np.isfinite(low) else f"{stats['mean']:.3f} [{low:.3f}, {stats['ci95_high']:.3f}]"
+
+    groups = ("all", "vision", "free") + tuple(VISION_SITUATIONS)
+    lines = ["| planner | scored scenes | " + " | ".join(groups) + " |", "|---" * (len(groups) + 2) + "|"]
+    for key, result in results.items():
+        scored = result["runs"][0]["groups"]["num_scored"]
+        lines.append(f"| {planner(key).label} | {scored} | " + " | ".join(cell(result["summary"].get(g)) for g in groups) + " |")
+    return "\n".join(lines)

@@ -1,0 +1,109 @@
+"""What ``wajepa study`` trains and compares, fixed before any number is looked at.
+
+The world: a ``vision`` scenario-mix world (``world.scenarios``) of training logs and held-out logs,
+written as two splits with different world seeds (``study_train``, ``study_test``), so no held-out
+road, light plan or incident was ever seen in training.
+
+The planners (``PLANNERS``):
+
+- ``cv``: constant velocity (NAVSIM's ``ConstantVelocityAgent``), deterministic;
+- ``ego_mlp``: NAVSIM's ego-status MLP (velocity, acceleration, driving command -> 8 poses, L1);
+- ``ego_history_mlp``: the same MLP given the history poses too: exactly WA-JEPA blind's information;
+- ``wajepa``: the paper's recipe, Stage 1 (hybrid masks, flow) then Stage 2 (joint, flow, full joint
+  attention), the default agent at CPU size;
+- ``blind``: identical, with every camera image a constant grey at training and at test (Stage 1 too);
+- ``no_stage1``: Stage 2 alone from random weights (no released V-JEPA 2 weights at this size);
+- ``regression``: regression instead of flow for the future latents (Stage 1 and Stage 2);
+- ``cascaded``: a separate future predictor (Stage 1's) feeding an action-only predictor;
+- ``causal``: the causal context (speed variant) instead of full joint attention (Stage 1 and 2).
+
+Every trained planner is trained with each of the training seeds and sampled with the sampling seeds.
+One CPU-sized configuration serves every variant; only the variant's switch differs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Any, Dict, Optional, Tuple
+
+PAPER_RECIPE: Dict[str, Any] = {}  # the agent's defaults are the paper's: joint, flow, full joint attention
+
+
+@dataclass(frozen=True)
+class Planner:
+    """One row of the study: its table label, what kind of planner it is, and its switches."""
+
+    key: str
+    label: str
+    kind: str  # constant_velocity | mlp | wajepa
+    agent: Dict[str, Any] = field(default_factory=dict)  # WAJEPAAgentConfig overrides (the variant's switch)
+    stage1: Optional[Dict[str, Any]] = None  # Stage-1 model overrides; None: no Stage 1
+    mlp_inputs: str = ""  # mlp: "status" or "status+history"
+
+
+PLANNERS: Tuple[Planner, ...] = (
+    Planner("cv", "constant velocity", "constant_velocity"),
+    Planner("ego_mlp", "ego-status MLP", "mlp", mlp_inputs="status"),
+    Planner("ego_history_mlp", "ego-status + history MLP", "mlp", mlp_inputs="status+history"),
+    Planner("wajepa", "WA-JEPA (Stage 1 + Stage 2)", "wajepa", agent=dict(PAPER_RECIPE), stage1={}),
+    Planner("blind", "WA-JEPA blind", "wajepa", agent={"blind": True}, stage1={"blind": True}),
+    Planner("no_stage1", "WA-JEPA without Stage 1", "wajepa"),
+    Planner("regression", "regression instead of flow", "wajepa", agent={"future_objective": "regression"},
+            stage1={"future_objective": "regression"}),
+    Planner("cascaded", "cascaded instead of joint", "wajepa", agent={"stage2_design": "cascaded"}, stage1={}),
+    Planner("causal", "causal context instead of full joint", "wajepa", agent={"causal_context": True},
+            stage1={"causal_context": True}),
+)
+PLANNER_KEYS = tuple(p.key for p in PLANNERS)
+
+
+def planner(key: str) -> Planner:
+    for p in PLANNERS:
+        if p.key == key:
+            return p
+    raise ValueError(f"unknown planner {key!r}; choose from {PLANNER_KEYS}")
+
+
+@dataclass(frozen=True)
+class StudySettings:
+    """The study's world, model size and budgets. ``full()`` is the study of ``docs/study.md``;
+    ``quick()`` the same protocol on a small world with short training (a smoke run)."""
+
+    train_logs: int = 36
+    test_logs: int = 12
+    frames: int = 60
+    world_seed: int = 0
+    render_size: Tuple[int, int] = (128, 72)  # (W, H) of the rendered cameras (the model sees 32 x 64 of them)
+    image_size: Tuple[int, int] = (32, 64)  # (H, W) the model sees
+    training_seeds: Tuple[int, ...] = (0, 1, 2)
+    sampling_seeds: Tuple[int, ...] = tuple(range(10))
+    batch_size: int = 16
+    stage1_steps: int = 400
+    stage2_steps: int = 1500
+    mlp_steps: int = 3000
+    planners: Tuple[str, ...] = PLANNER_KEYS
+    # the CPU-sized WA-JEPA every variant shares (a 2-block ViT of width 64, a 2-block predictor of
+    # width 64); learning rates for training from scratch on a CPU, not the paper's fine-tuning ones
+    agent: Dict[str, Any] = field(default_factory=lambda: dict(
+        encoder_arch="vit_tiny", activation_checkpointing=False, predictor_width=64, predictor_depth=2,
+        predictor_heads=4, lr_encoder=1e-3, lr_scene_projector=3e-3, lr_predictor=3e-3, warmup_steps=50,
+        ema_momentum=0.99, autocast_dtype=None))
+    stage1_optim: Dict[str, Any] = field(default_factory=lambda: dict(
+        lr_encoder=1e-3, lr_scene_projector=3e-3, lr_predictor=3e-3, warmup_steps=20))
+
+    @classmethod
+    def full(cls) -> StudySettings:
+        return cls()
+
+    @classmethod
+    def quick(cls) -> StudySettings:
+        return cls(train_logs=6, test_logs=3, frames=40, training_seeds=(0, 1), sampling_seeds=(0, 1, 2),
+                   stage1_steps=30, stage2_steps=60, mlp_steps=300)
+
+    def with_overrides(self, **kwargs: Any) -> StudySettings:
+        return replace(self, **kwargs)
+
+    def to_dict(self) -> Dict[str, Any]:
+        from dataclasses import asdict
+
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}

@@ -1,0 +1,113 @@
+"""The study's outputs: ``results.json`` (every number), ``results.md`` (the tables and the goals'
+verdicts) and the plots (metrics per situation and planner with 95% intervals; BEV examples of
+vision scenes)."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any, Dict, List, Mapping, Optional
+
+import numpy as np
+
+from ..fileio import atomic_write_text
+from ..world import SITUATIONS
+from .metrics import GROUPS, METRIC_LABELS
+
+
+def _cell(stats: Optional[Mapping[str, Any]], decimals: int = 2) -> str:
+    """``mean [low, high]`` (95% t-interval over training seeds), or the mean alone for one run."""
+    if stats is None:
+        return "–"
+    mean = stats["mean"]
+    low, high = stats.get("ci95_low"), stats.get("ci95_high")
+    if low is None or not math.isfinite(low):
+        return f"{mean:.{decimals}f}"
+    return f"{mean:.{decimals}f} [{low:.{decimals}f}, {high:.{decimals}f}]"
+
+
+def _table(results: Mapping[str, Any], groups, metric: str, decimals: int) -> List[str]:
+    counts = results["world"]["test_scenes_per_group"]
+    head = "| planner | " + " | ".join(f"{g} (n={counts[g]})" for g in groups) + " |"
+    lines = [head, "|---" * (len(groups) + 1) + "|"]
+    for key, planner in results["planners"].items():
+        n_runs = len(planner["runs"])
+        cells = [_cell(planner["summary"][g][metric], decimals) for g in groups]
+        lines.append(f"| {planner['label']} ({n_runs} run{'s' if n_runs > 1 else ''}) | " + " | ".join(cells) + " |")
+    return lines
+
+
+def results_table(results: Mapping[str, Any]) -> str:
+    s = results["settings"]
+    w = results["world"]
+    lines = [
+        f"Held-out logs of a `vision` world: {w['test_scenes']} scenes ({w['train_scenes']} training scenes); "
+        f"open-loop metrics (not PDMS), mean over {len(s['sampling_seeds'])} sampling seeds, "
+        f"[95% t-interval over {len(s['training_seeds'])} training seeds].",
+        "",
+        "ADE [m] (lower is better):",
+        "",
+    ]
+    lines += _table(results, ("all", "vision", "free"), "ade", 2)
+    lines += ["", "Collision rate (share of scenes whose predicted ego box overlaps another object's):", ""]
+    lines += _table(results, ("all", "vision", "free"), "collision_rate", 3)
+    lines += ["", "ADE [m] per situation:", ""]
+    lines += _table(results, SITUATIONS, "ade", 2)
+    lines += ["", "Collision rate per situation:", ""]
+    lines += _table(results, SITUATIONS, "collision_rate", 3)
+    lines += ["", "FDE [m] and drivable-area violations, all held-out scenes:", "",
+              "| planner | FDE [m] | drivable-area violations |", "|---|---|---|"]
+    for planner in results["planners"].values():
+        lines.append(f"| {planner['label']} | {_cell(planner['summary']['all']['fde'])} | "
+                     f"{_cell(planner['summary']['all']['drivable_area_violation_rate'], 3)} |")
+    if results.get("pdms"):
+        lines += ["", "PDMS, NAVSIM's one-stage scorer on the held-out logs:", "", results["pdms"]["table"]]
+    lines += ["", "Goals (lower ADE and collision rate are better):", ""]
+    for check in results["goals"]:
+        verdict = "met" if check["met"] else ("not met" if check["met"] is not None else "n/a")
+        numbers = ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in check["numbers"].items())
+        lines.append(f"- {check['goal']}: **{verdict}** ({numbers})")
+    return "\n".join(lines)
+
+
+def write_outputs(out_dir: Path, results: Dict[str, Any]) -> None:
+    results["table"] = results_table(results)
+    atomic_write_text(out_dir / "results.json", json.dumps(results, indent=1, default=json_default) + "\n")
+    atomic_write_text(out_dir / "results.md", results["table"] + "\n")
+
+
+def json_default(value: Any):
+    if isinstance(value, (np.floating, np.integer)):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return str(value)
+
+
+def write_plots(out_dir: Path, results: Mapping[str, Any], runner) -> Dict[str, str]:
+    from ..eval import plots
+
+    keys = list(results["planners"])
+    groups = [g for g in GROUPS if results["world"]["test_scenes_per_group"].get(g, 0) > 0]
+    paths = {}
+    for metric, name in (("ade", "situation_ade.png"), ("collision_rate", "situation_collisions.png")):
+        summary = {results["planners"][k]["label"]: results["planners"][k]["summary"] for k in keys}
+        paths[metric] = str(plots.plot_group_bars(out_dir / name, summary, groups, metric, METRIC_LABELS[metric]))
+    first = runner.settings.training_seeds[0]
+    examples = {key: preds[first] for key, preds in runner.predictions.items() if first in preds}
+    if "wajepa" in examples:
+        from ..world import VISION_SITUATIONS
+
+        tags = np.asarray(runner.data.test_tags)
+        onset = np.nonzero(np.isin(tags, VISION_SITUATIONS) & ~runner.data.test_responding)[0]
+        picks: List[int] = []
+        for tag in VISION_SITUATIONS:  # one scene per vision situation first, spread over the logs
+            picks += [int(i) for i in onset if tags[i] == tag][:1]
+        picks = picks[:6]
+        baselines = {label: examples[key][0][picks] for key, label in (("blind", "WA-JEPA blind"), ("ego_mlp", "ego-status MLP"),
+                                                                        ("cv", "constant velocity")) if key in examples}
+        paths["bev"] = str(plots.plot_bev_trajectories(
+            out_dir / "bev_vision_scenes.png", runner.data.ground_truth[picks], np.transpose(examples["wajepa"][:, picks], (1, 0, 2, 3)),
+            baselines, polygons=[runner.data.polygons[i] for i in picks], titles=[f"{tags[i]} (held-out scene {i})" for i in picks]))
+    return paths

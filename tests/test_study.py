@@ -1,0 +1,102 @@
+"""``wajepa study``: the protocol runs end to end, and its aggregation and goal verdicts are right."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from navsim_wajepa.study.metrics import goal_checks, group_masks, group_values, intervals_separate, over_training_seeds
+from navsim_wajepa.study.protocol import PLANNER_KEYS, StudySettings, planner
+
+
+def test_group_values_average_scenes_of_a_group_then_sampling_seeds():
+    tags = ["free", "red_light", "red_light", "turn"]
+    masks = group_masks(tags)
+    assert masks["vision"].tolist() == [False, True, True, False]
+    ade = np.array([[1.0, 2.0, 4.0, 8.0], [3.0, 4.0, 6.0, 8.0]])  # 2 sampling seeds x 4 scenes
+    values = group_values({"ade": ade}, masks)
+    assert values["red_light"]["ade"] == pytest.approx(4.0)  # (3 + 5) / 2
+    assert values["all"]["ade"] == pytest.approx((3.75 + 5.25) / 2)
+    assert values["pedestrian"]["ade"] is None  # no scene of that tag
+
+
+def test_statistics_over_training_seeds_and_the_interval_test():
+    runs = [{"vision": {"ade": v}} for v in (1.0, 1.2, 1.1)]
+    stats = over_training_seeds(runs)["vision"]["ade"]
+    assert stats["n"] == 3 and stats["mean"] == pytest.approx(1.1)
+    assert stats["ci95_low"] < 1.1 < stats["ci95_high"]
+    far = over_training_seeds([{"vision": {"ade": v}} for v in (2.0, 2.1, 2.2)])["vision"]["ade"]
+    assert intervals_separate(stats, far) and not intervals_separate(far, stats)
+    near = over_training_seeds([{"vision": {"ade": v}} for v in (1.15, 1.25, 1.2)])["vision"]["ade"]
+    assert not intervals_separate(stats, near)  # lower mean, overlapping intervals: not separated
+    single = over_training_seeds([{"vision": {"ade": 3.0}}])["vision"]["ade"]  # a deterministic planner
+    assert single["n"] == 1 and intervals_separate(stats, single)
+
+
+def test_goal_checks_name_what_they_compare_and_say_so_when_a_goal_is_missed():
+    def s(mean, spread=0.01):
+        return {"mean": mean, "ci95_low": mean - spread, "ci95_high": mean + spread}
+
+    summary = {
+        "wajepa": {"vision": {"ade": s(1.0), "collision_rate": s(0.10)}, "free": {"ade": s(0.9)}, "all": {"ade": s(1.0)}},
+        "blind": {"vision": {"ade": s(1.5), "collision_rate": s(0.05)}, "all": {"ade": s(1.2)}},
+        "ego_mlp": {"vision": {"ade": s(1.4), "collision_rate": s(0.2)}, "free": {"ade": s(0.7)}},
+        "regression": {"all": {"ade": s(0.95)}},
+    }
+    checks = {c["goal"]: c["met"] for c in goal_checks(summary)}
+    assert checks["vision scenes: WA-JEPA ade below blind's, 95% intervals apart"] is True
+    assert checks["vision scenes: WA-JEPA collision_rate below blind's, 95% intervals apart"] is False
+    assert checks["free-driving scenes: WA-JEPA ADE within 10% of the ego-status MLP's"] is False  # 0.9 > 0.77
+    assert checks["paper's claim flow > regression (ADE, all held-out scenes)"] is False
+    assert not any("cascaded" in goal for goal in checks)  # a planner that did not run is not judged
+
+
+def test_every_planner_is_one_switch_of_the_paper_recipe():
+    recipe = planner("wajepa")
+    assert recipe.agent == {} and recipe.stage1 == {}
+    for key in ("blind", "regression", "cascaded", "causal"):
+        assert len(planner(key).agent) == 1, key
+    assert planner("no_stage1").stage1 is None
+    with pytest.raises(ValueError, match="unknown planner"):
+        planner("wa-jepa")
+
+
+@pytest.fixture(scope="module")
+def quick_study(tmp_path_factory):
+    from navsim_wajepa.study.run import study_cli
+
+    out = tmp_path_factory.mktemp("study")
+    assert study_cli(["--quick", "--out", str(out), "--no-progress"]) == 0
+    return out
+
+
+def test_study_quick_runs_end_to_end_and_writes_its_table_json_and_plots(quick_study):
+    out = quick_study
+    results = json.loads((out / "results.json").read_text())
+    quick = StudySettings.quick()
+    assert set(results["planners"]) == set(PLANNER_KEYS)
+    for key, entry in results["planners"].items():
+        expected_runs = 1 if key == "cv" else len(quick.training_seeds)
+        assert len(entry["runs"]) == expected_runs, key
+        stats = entry["summary"]["all"]["ade"]
+        assert stats["n"] == expected_runs and np.isfinite(stats["mean"]) and stats["mean"] > 0
+    counts = results["world"]["test_scenes_per_group"]
+    assert counts["all"] == results["world"]["test_scenes"] > 0 and counts["vision"] > 0
+    table = (out / "results.md").read_text()
+    for text in ("ADE [m] per situation", "Collision rate per situation", "WA-JEPA blind", "Goals"):
+        assert text in table
+    assert any(g["goal"].startswith("vision scenes") for g in results["goals"])
+    for name in ("situation_ade.png", "situation_collisions.png", "bev_vision_scenes.png"):
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+
+
+def test_study_world_holds_out_logs_of_another_world_seed(quick_study):
+    world = quick_study / "world"
+    train = {p.stem for p in (world / "navsim_logs" / "study_train").glob("*.pkl")}
+    test = {p.stem for p in (world / "navsim_logs" / "study_test").glob("*.pkl")}
+    assert train and test and not train & test
+    assert all("_s0_" in name for name in train) and all("_s1_" in name for name in test)
+    situations = json.loads((world / "synthetic_world" / "study_test" / "situations.json").read_text())
+    assert situations["scenario_mix"] == "vision"
