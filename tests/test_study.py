@@ -36,8 +36,8 @@ def test_statistics_over_training_seeds_and_the_interval_test():
 
 
 def test_goal_checks_name_what_they_compare_and_say_so_when_a_goal_is_missed():
-    def s(mean, spread=0.01):
-        return {"mean": mean, "ci95_low": mean - spread, "ci95_high": mean + spread}
+    def s(mean, spread=0.01, n=3):
+        return {"mean": mean, "ci95_low": mean - spread, "ci95_high": mean + spread, "n": n}
 
     summary = {
         "wajepa": {"vision": {"ade": s(1.0), "collision_rate": s(0.10)}, "free": {"ade": s(0.9)}, "all": {"ade": s(1.0)}},
@@ -51,6 +51,9 @@ def test_goal_checks_name_what_they_compare_and_say_so_when_a_goal_is_missed():
     assert checks["free-driving scenes: WA-JEPA ADE within 10% of the ego-status MLP's"] is False  # 0.9 > 0.77
     assert checks["paper's claim flow > regression (ADE, all held-out scenes)"] is False
     assert not any("cascaded" in goal for goal in checks)  # a planner that did not run is not judged
+    summary["wajepa"]["vision"]["ade"] = {"mean": 1.0, "ci95_low": None, "ci95_high": None, "n": 1}
+    one_seed = {c["goal"]: c["met"] for c in goal_checks(summary)}
+    assert one_seed["vision scenes: WA-JEPA ade below blind's, 95% intervals apart"] is None  # no interval: n/a
 
 
 def test_every_planner_is_one_switch_of_the_paper_recipe():

@@ -92,8 +92,10 @@ def goal_checks(summary: Mapping[str, Mapping[str, Mapping[str, dict]]]) -> List
             a, b = stat("wajepa", "vision", metric), stat(other, "vision", metric)
             if a is None or b is None:
                 continue
-            add(f"vision scenes: WA-JEPA {metric} below {other}'s, 95% intervals apart",
-                a["mean"] < b["mean"] and intervals_separate(a, b), {"wajepa": a["mean"], other: b["mean"]})
+            # one training seed gives no interval: the goal cannot be judged (n/a), not met by default
+            verdict = None if a["n"] < 2 else a["mean"] < b["mean"] and intervals_separate(a, b)
+            add(f"vision scenes: WA-JEPA {metric} below {other}'s, 95% intervals apart", verdict,
+                {"wajepa": a["mean"], other: b["mean"]})
     a, b = stat("wajepa", "free", "ade"), stat("ego_mlp", "free", "ade")
     if a is not None and b is not None:
         add("free-driving scenes: WA-JEPA ADE within 10% of the ego-status MLP's", a["mean"] <= 1.10 * b["mean"],

@@ -79,7 +79,7 @@ class StudySettings:
     sampling_seeds: Tuple[int, ...] = tuple(range(10))
     batch_size: int = 16
     stage1_steps: int = 400
-    stage2_steps: int = 1500
+    stage2_steps: int = 1200
     mlp_steps: int = 3000
     planners: Tuple[str, ...] = PLANNER_KEYS
     # the CPU-sized WA-JEPA every variant shares (a 2-block ViT of width 64, a 2-block predictor of

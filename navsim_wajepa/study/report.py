@@ -65,7 +65,7 @@ def results_table(results: Mapping[str, Any]) -> str:
         lines += ["", "PDMS, NAVSIM's one-stage scorer on the held-out logs:", "", results["pdms"]["table"]]
     lines += ["", "Goals (lower ADE and collision rate are better):", ""]
     for check in results["goals"]:
-        verdict = "met" if check["met"] else ("not met" if check["met"] is not None else "n/a")
+        verdict = "met" if check["met"] else ("not met" if check["met"] is not None else "n/a (one training seed, no interval)")
         numbers = ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in check["numbers"].items())
         lines.append(f"- {check['goal']}: **{verdict}** ({numbers})")
     return "\n".join(lines)
