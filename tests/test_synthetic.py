@@ -11,6 +11,7 @@ import pytest
 import yaml
 from PIL import Image
 
+from navsim_wajepa.cli import main as main_cli
 from navsim_wajepa.fileio import dump_portable_pickle
 from navsim_wajepa.world import (
     NUPLAN_MAP_LOCATIONS,
@@ -258,11 +259,73 @@ def test_interrupted_generation_leaves_nothing_half_written(tmp_path, monkeypatc
     calls.clear()
     monkeypatch.setattr(world_write, "render_log", failing)
     with pytest.raises(KeyboardInterrupt):
-        write_world(out, seed=2, **kwargs)
+        write_world(out, seed=2, overwrite=True, **kwargs)
     after = {p: p.read_bytes() for p in out.rglob("*") if p.is_file() and p.suffix == ".pkl"}
     assert before == after and len(before) == 4
     assert (info.logs_dir / f"{info.log_names[0]}.pkl").exists()
     assert [p.name for p in tmp_path.iterdir()] == ["out"]
+
+
+SMALL_WORLD = dict(num_logs=1, num_frames=14, image_size=(32, 18), maps=False, write_lidar=False)
+
+
+def test_make_world_refuses_to_replace_data_it_did_not_write_unless_overwrite(tmp_path, capsys):
+    out = tmp_path / "openscene"
+    real_log = out / "navsim_logs" / "mini" / "real_log.pkl"
+    real_maps = out / "maps" / "nuplan-maps-v1.0.json"
+    other_split = out / "navsim_logs" / "trainval" / "keep.pkl"
+    for path in (real_log, real_maps, other_split):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text("precious")
+    with pytest.raises(FileExistsError, match="navsim_logs/mini.*overwrite"):
+        write_world(out, split="mini", **SMALL_WORLD)
+    assert real_log.read_text() == "precious" and not any(p.name.startswith(".openscene") for p in tmp_path.iterdir())
+    assert main_cli(["make-world", str(out), "--split", "mini", "--logs", "1", "--frames", "14", "--no-maps"]) == 2
+    assert "already holds navsim_logs/mini" in capsys.readouterr().err  # the message, not a traceback
+    info = write_world(out, split="mini", overwrite=True, **SMALL_WORLD)
+    assert info.replaced == ["navsim_logs/mini"] and not real_log.exists()
+    assert real_maps.read_text() == "precious" and other_split.read_text() == "precious"  # maps=False: not touched
+
+
+def test_a_second_split_keeps_the_worlds_own_maps_without_overwrite(tmp_path):
+    pytest.importorskip("geopandas")
+    pytest.importorskip("pyogrio")
+    out = tmp_path / "w"
+    small = dict(SMALL_WORLD, maps=True)
+    write_world(out, split="a", **small)
+    info = write_world(out, split="b", **small)  # maps rebuilt for both splits: nothing of value replaced
+    assert info.replaced == [] and (out / "maps" / world_write.MAPS_MARKER).is_file()
+    with pytest.raises(FileExistsError, match="navsim_logs/a"):
+        write_world(out, split="a", **small)
+
+
+def test_a_commit_cut_short_is_completed_by_the_next_run_and_stale_staging_is_removed(tmp_path, monkeypatch):
+    out = tmp_path / "w"
+    old = write_world(out, split="mini", seed=1, **SMALL_WORLD)
+    old_logs = sorted(p.name for p in old.logs_dir.iterdir())
+    real_move, moves = world_write._move, []
+
+    def cut_short(src, dst):
+        moves.append(dst)
+        if len(moves) == 3:  # old sensors aside, new sensors in, old world record aside: then the interruption
+            raise KeyboardInterrupt("Ctrl-C during the final renames")
+        real_move(src, dst)
+
+    monkeypatch.setattr(world_write, "_move", cut_short)
+    with pytest.raises(KeyboardInterrupt):
+        write_world(out, split="mini", seed=2, overwrite=True, **SMALL_WORLD)
+    monkeypatch.setattr(world_write, "_move", real_move)
+    assert (out / world_write.COMMIT_JOURNAL).is_file()  # the staging folder and its journal survive
+    stale = tmp_path / ".w.make-world-999999-abc"  # a kill -9'd run (no such process)
+    stale.mkdir()
+    done = world_write.recover_interrupted(out)
+    assert any("completed the interrupted commit" in line for line in done) and any(str(stale) in line for line in done)
+    assert not (out / world_write.COMMIT_JOURNAL).exists() and not stale.exists()
+    new_logs = sorted(p.name for p in (out / "navsim_logs" / "mini").iterdir())
+    assert new_logs != old_logs  # the new world (seed 2), complete: logs, sensors and records of the same logs
+    names = {Path(n).stem for n in new_logs}
+    assert {p.name for p in (out / "sensor_blobs" / "mini").iterdir()} == names
+    assert {p.stem for p in (out / "synthetic_world" / "mini").glob("*.pkl")} == names
 
 
 def test_split_configs_are_navsim_scene_filters_over_the_logs(world):

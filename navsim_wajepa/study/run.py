@@ -60,7 +60,8 @@ def write_study_world(root: Path, settings: StudySettings, progress: bool = True
     for split, logs, seed in ((TRAIN_SPLIT, settings.train_logs, settings.world_seed),
                               (TEST_SPLIT, settings.test_logs, settings.world_seed + 1)):
         write_world(root, split=split, num_logs=logs, num_frames=settings.frames, seed=seed,
-                    image_size=settings.render_size, maps=None, write_lidar=False, progress=progress, scenarios="vision")
+                    image_size=settings.render_size, maps=None, write_lidar=False, progress=progress, scenarios="vision",
+                    overwrite=True)  # the study owns its world folder; the stamp said it is another world
     atomic_write_text(stamp, json.dumps(wanted, indent=1) + "\n")
     return wanted
 

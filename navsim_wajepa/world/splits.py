@@ -67,6 +67,8 @@ class WorldInfo:
     synthetic_scene_tokens: List[str] = field(default_factory=list)
     scenario_mix: str = "default"
     situation_shares: Dict[str, float] = field(default_factory=dict)  # share of scenes per situation tag
+    replaced: List[str] = field(default_factory=list)  # paths of the target that held data and were replaced
+    recovered: List[str] = field(default_factory=list)  # what an interrupted earlier run left, and what was done
 
     @property
     def logs_dir(self) -> Path:

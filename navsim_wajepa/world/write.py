@@ -10,6 +10,7 @@ import json
 import os
 import pickle
 import shutil
+import sys
 import tempfile
 from pathlib import Path
 from typing import List, Optional, Sequence, Tuple
@@ -37,19 +38,101 @@ def _geopandas_available() -> bool:
     return True
 
 
-def _commit(tmp: Path, out: Path, replace: Sequence[str]) -> None:
-    """Move each relative path of ``replace`` from ``tmp`` into ``out`` (each a single rename,
-    the old version moved aside first); a path missing in ``tmp`` is removed from ``out``."""
-    out.mkdir(parents=True, exist_ok=True)
-    trash = tmp / ".replaced"
-    for rel in replace:
-        src, dst = tmp / rel, out / rel
-        if dst.exists() or dst.is_symlink():
-            (trash / rel).parent.mkdir(parents=True, exist_ok=True)
-            os.replace(dst, trash / rel)
-        if src.exists():
+MAPS_MARKER = ".written-by-wajepa-make-world"  # marks maps/ as ours: rebuilt from every split's records
+COMMIT_JOURNAL = ".make-world-commit.json"  # in the target while a world is being moved into place
+STAGING_PREFIX = ".{name}.make-world-"
+
+
+def _replaced_paths(split: str, maps_on: bool) -> List[str]:
+    """Every path (relative to the target) that writing ``split`` replaces or removes, in commit order."""
+    tts = "navsim_config/train_test_split"
+    paths = [f"sensor_blobs/{split}", f"synthetic_world/{split}", f"{split}_two_stage",
+             f"{tts}/synthetic_{split}.yaml", f"{tts}/scene_filter/synthetic_{split}.yaml",
+             f"{tts}/synthetic_{split}_two_stage.yaml", f"{tts}/scene_filter/synthetic_{split}_two_stage.yaml"]
+    if maps_on:
+        paths.append("maps")
+    paths.append(f"navsim_logs/{split}")  # last: NAVSIM discovers logs here
+    return paths
+
+
+def _conflicts(out: Path, paths: Sequence[str]) -> List[str]:
+    """The paths of ``paths`` that exist in ``out`` and hold data this world would lose (our own
+    maps are not: they are rebuilt to cover every split, so adding a split to a world keeps them)."""
+    found = []
+    for rel in paths:
+        target = out / rel
+        if not (target.exists() or target.is_symlink()):
+            continue
+        if rel == "maps" and (target / MAPS_MARKER).is_file():
+            continue
+        found.append(rel)
+    return found
+
+
+_move = os.replace  # one rename; a module attribute so that a test can cut a commit short
+
+
+def _move_into_place(staging: Path, out: Path, paths: Sequence[str], present: Sequence[str]) -> None:
+    """Idempotent: each step checks what is already done, so a crashed commit can be run again.
+    A path in ``present`` moves from ``staging`` to ``out`` (the old version moved aside first);
+    any other path of ``paths`` is moved aside (it is not part of the new world)."""
+    trash = staging / ".replaced"
+    for rel in paths:
+        src, dst, aside = staging / rel, out / rel, trash / rel
+        if rel in present:
+            if not src.exists():
+                continue  # moved in by an earlier, interrupted commit
+            if (dst.exists() or dst.is_symlink()) and not aside.exists():
+                aside.parent.mkdir(parents=True, exist_ok=True)
+                _move(dst, aside)
             dst.parent.mkdir(parents=True, exist_ok=True)
-            os.replace(src, dst)
+            _move(src, dst)
+        elif (dst.exists() or dst.is_symlink()) and not aside.exists():
+            aside.parent.mkdir(parents=True, exist_ok=True)
+            _move(dst, aside)
+
+
+def _commit(staging: Path, out: Path, paths: Sequence[str]) -> None:
+    """Move the new world from ``staging`` into ``out``. A journal written first names the staging
+    folder and the paths, so a commit cut short (Ctrl-C, kill -9, power loss) is completed by the
+    next ``make-world`` on ``out`` (``recover_interrupted``): the world is the old one until the
+    journal exists, and the new one once the next run has rolled it forward."""
+    out.mkdir(parents=True, exist_ok=True)
+    present = [rel for rel in paths if (staging / rel).exists()]
+    journal = out / COMMIT_JOURNAL
+    atomic_write_text(journal, json.dumps({"staging": str(staging), "paths": list(paths), "present": present}) + "\n")
+    _move_into_place(staging, out, paths, present)
+    journal.unlink()
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def recover_interrupted(out: Path) -> List[str]:
+    """Finish a commit that was cut short, and delete the staging folders of killed runs.
+    Returns what was done, one line each (the CLI prints them)."""
+    done: List[str] = []
+    journal = out / COMMIT_JOURNAL
+    if journal.is_file():
+        entry = json.loads(journal.read_text())
+        staging = Path(entry["staging"])
+        if staging.is_dir():
+            _move_into_place(staging, out, entry["paths"], entry["present"])
+            done.append(f"completed the interrupted commit of {staging.name} into {out}")
+        journal.unlink()
+    for staging in sorted(out.parent.glob(STAGING_PREFIX.format(name=out.name) + "*")):
+        pid = staging.name[len(STAGING_PREFIX.format(name=out.name)):].split("-")[0]
+        if staging.is_dir() and pid.isdigit() and not _pid_alive(int(pid)) and int(pid) != os.getpid():
+            shutil.rmtree(staging, ignore_errors=True)
+            done.append(f"removed {staging} (left by an interrupted make-world, process {pid})")
+    return done
 
 
 def write_world(
@@ -66,11 +149,14 @@ def write_world(
     jpeg_quality: int = 90,
     progress: bool = False,
     scenarios: str = "default",
+    overwrite: bool = False,
 ) -> WorldInfo:
     """Write a synthetic OpenScene-format world (see the ``navsim_wajepa.world`` docstring for the layout).
 
-    ``maps=None`` writes nuPlan GPKG maps when geopandas is installed. Regenerating a split
-    replaces it; maps always cover every split present in ``out_dir``. ``scenarios`` names the
+    ``maps=None`` writes nuPlan GPKG maps when geopandas is installed; maps always cover every split
+    present in ``out_dir``. A target that already holds anything this split would replace (its logs,
+    sensors, configs, or maps that ``make-world`` did not write) is refused unless ``overwrite``; even
+    then only the paths of this split (and our maps) are replaced, listed in ``WorldInfo.replaced``. ``scenarios`` names the
     scenario mix (``world.scenarios``: ``default`` or ``vision``); every scene's situation tag is
     written with the world (``synthetic_world/<split>/situations.json`` and each log's record).
     """
@@ -91,7 +177,14 @@ def write_world(
         raise ImportError("maps=True needs geopandas and pyogrio: pip install 'navsim-wajepa[maps]'")
     out = Path(out_dir).expanduser().resolve()
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.make-world-", dir=out.parent))
+    recovered = recover_interrupted(out)
+    paths = _replaced_paths(split, maps_on)
+    conflicts = _conflicts(out, paths)
+    if conflicts and not overwrite:
+        raise FileExistsError(
+            f"{out} already holds {', '.join(conflicts)}, which writing split {split!r} would replace; choose another "
+            "folder or split, or pass overwrite=True (make-world --overwrite) to replace exactly these paths")
+    tmp = Path(tempfile.mkdtemp(prefix=STAGING_PREFIX.format(name=out.name) + f"{os.getpid()}-", dir=out.parent))
     try:
         logs_dir = tmp / "navsim_logs" / split
         sensor_dir = tmp / "sensor_blobs" / split
@@ -149,21 +242,16 @@ def write_world(
             (cfg / f"{two_config}.yaml").write_text(split_yaml(two_config, split, mapping))
             (cfg / "scene_filter" / f"{two_config}.yaml").write_text(
                 scene_filter_yaml(log_names, TWO_STAGE_NUM_FUTURE, tokens=stage_one, synthetic_tokens=synthetic))
-        tts = "navsim_config/train_test_split"
-        replace = [
-            f"sensor_blobs/{split}", f"synthetic_world/{split}", f"{split}_two_stage",
-            f"{tts}/{split_config}.yaml", f"{tts}/scene_filter/{split_config}.yaml",
-            f"{tts}/{two_config}.yaml", f"{tts}/scene_filter/{two_config}.yaml",
-        ]
         if maps_on:
-            replace.append("maps")
-        replace.append(f"navsim_logs/{split}")  # last: NAVSIM discovers logs here
-        _commit(tmp, out, replace)
+            (tmp / "maps" / MAPS_MARKER).write_text("maps written by wajepa make-world; rebuilt with every split\n")
+        _commit(tmp, out, paths)
     finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        if not (out / COMMIT_JOURNAL).is_file():  # a commit cut short keeps its staging for the next run
+            shutil.rmtree(tmp, ignore_errors=True)
     return WorldInfo(
         out, split, log_names, locations, frame_tokens, num_frames, image_size, maps_on, split_config,
         two_config if two_stage else None, mapping, synthetic, scenario_mix=mix.name, situation_shares=summary["shares"],
+        replaced=conflicts, recovered=recovered,
     )
 
 
@@ -198,10 +286,21 @@ def make_world_cli(argv: List[str]) -> int:
     parser.add_argument("--scenarios", choices=sorted(SCENARIO_MIXES), default="default",
                         help="scenario mix: default (NAVSIM smoke benchmark) or vision (most scenes set by what only the "
                              "cameras show: red lights, obstacles, crossing pedestrians, braking lead vehicles, curves)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace this split's logs, sensors and configs (and maps make-world did not write) if present")
     args = parser.parse_args(argv)
-    info = write_world(
-        args.out, split=args.split, num_logs=args.logs, num_frames=args.frames, seed=args.seed, image_size=args.image_size,
-        maps=args.maps, two_stage=args.two_stage, write_lidar=not args.no_lidar, progress=True, scenarios=args.scenarios,
-    )
+    try:
+        info = write_world(
+            args.out, split=args.split, num_logs=args.logs, num_frames=args.frames, seed=args.seed, image_size=args.image_size,
+            maps=args.maps, two_stage=args.two_stage, write_lidar=not args.no_lidar, progress=True, scenarios=args.scenarios,
+            overwrite=args.overwrite,
+        )
+    except (ValueError, FileExistsError, ImportError) as error:
+        print(f"wajepa make-world: error: {error}", file=sys.stderr)  # the message alone, no traceback
+        return 2
+    for line in info.recovered:
+        print(line)
+    if info.replaced:
+        print(f"replaced in {info.out_dir}: {', '.join(info.replaced)}")
     print(info.instructions())
     return 0
