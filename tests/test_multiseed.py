@@ -267,6 +267,71 @@ def test_a_seed_with_a_csv_is_not_scored_again_and_one_with_a_pickle_is_not_resa
     assert summary["metrics"]["EPDMS"]["mean"] == pytest.approx(100 * (0.8 + 0.71 + 0.72) / 3)
 
 
+def test_a_csv_cut_short_does_not_count_as_scored_and_is_scored_again(tmp_path):
+    tokens = _tokens(4)
+    csv = _write_one_stage_csv(seed_dir(tmp_path, 0) / "2025.01.01.00.00.00.csv", tokens, 0.8)
+    write_submission(seed_dir(tmp_path, 0) / SUBMISSION_FILE, build_submission({}, {}))
+    text = csv.read_text()
+    csv.write_text(text[: len(text) // 2])  # NAVSIM killed while writing: no summary row
+    plan = plan_seeds(tmp_path, [0])
+    assert plan.need_scoring == [0] and plan.need_trajectories == []
+    assert not csv.exists() and csv.with_name(csv.name + ".incomplete").is_file()
+
+
+def test_the_same_seed_twice_is_an_error_naming_both_files(tmp_path):
+    from navsim_wajepa.eval.stats import ScoreCSVError, summarize_score_csvs
+
+    tokens = _tokens(3)
+    a = _write_one_stage_csv(tmp_path / "seed_1" / "a.csv", tokens, 0.8)
+    b = _write_one_stage_csv(tmp_path / "seed_1" / "b.csv", tokens, 0.7)
+    c = _write_one_stage_csv(tmp_path / "seed_2" / "c.csv", tokens, 0.75)
+    with pytest.raises(ScoreCSVError, match="the same score CSV is given twice"):
+        summarize_score_csvs([str(a), str(a)])
+    for path, seed in ((a, 1), (b, 1), (c, 2)):
+        write_seed_metadata(path, {"seed": seed})
+    with pytest.raises(ScoreCSVError, match=r"seed 1 is given twice: .*a\.csv and .*b\.csv"):
+        summarize_score_csvs([str(a), str(b), str(c)])
+    assert summarize_score_csvs([str(a), str(c)]).stats_by_metric["EPDMS"].n == 2
+
+
+def _identity(tmp_path, checkpoint_bytes: bytes, **agent):
+    from omegaconf import OmegaConf
+
+    checkpoint = tmp_path / "agent.ckpt"
+    checkpoint.write_bytes(checkpoint_bytes)
+    cfg = OmegaConf.create({"agent": {"checkpoint_path": str(checkpoint), "config": dict(agent)}})
+    return multiseed.run_identity(cfg, ["train_test_split=navtest"], "navtest", "one-stage", None, "359c7f7")
+
+
+def test_results_of_another_checkpoint_are_an_error_naming_what_changed_unless_overwrite_or_resume(tmp_path):
+    out = tmp_path / "score"
+    out.mkdir()
+    first = _identity(tmp_path, b"weights v1", num_sampling_steps=4)
+    assert multiseed.check_identity(out, first, overwrite=False, resume=False) == []
+    _write_one_stage_csv(seed_dir(out, 0) / "2025.01.01.00.00.00.csv", _tokens(2), 0.8)
+    assert multiseed.check_identity(out, first, overwrite=False, resume=False) == []  # same run: resumes
+    retrained = _identity(tmp_path, b"weights v2", num_sampling_steps=4)  # same path, new content
+    with pytest.raises(ScoringError, match="checkpoint:.*--overwrite.*--resume"):
+        multiseed.check_identity(out, retrained, overwrite=False, resume=False)
+    other_config = _identity(tmp_path, b"weights v1", num_sampling_steps=8)
+    with pytest.raises(ScoringError, match="agent:"):
+        multiseed.check_identity(out, other_config, overwrite=False, resume=False)
+    kept = multiseed.check_identity(out, retrained, overwrite=False, resume=True)
+    assert kept and kept[0].startswith("checkpoint") and seed_dir(out, 0).is_dir()
+    assert multiseed.check_identity(out, first, overwrite=True, resume=False) == [] and not seed_dir(out, 0).exists()
+
+
+def test_a_metric_cache_missing_tokens_is_an_error_and_the_summary_counts_the_scored_tokens(tmp_path):
+    tokens = _tokens(11)
+    (tmp_path / multiseed.SPLIT_TOKENS_FILE).write_text(json.dumps({"split": "navtest", "stage_one": tokens, "stage_two": []}))
+    csv = _write_one_stage_csv(seed_dir(tmp_path, 0) / "2025.01.01.00.00.00.csv", tokens[:6], 0.5)
+    with pytest.raises(ScoringError, match="scored 6 of the split's 11 tokens.*--allow-missing-tokens"):
+        multiseed.check_scored_tokens(tmp_path, [csv], allow_missing=False)
+    assert multiseed.check_scored_tokens(tmp_path, [csv], allow_missing=True) == 11
+    write_seed_metadata(csv, {"seed": 0, "split_tokens": multiseed.split_token_count(tmp_path)})
+    assert "6 scored tokens of the split's 11" in write_summary(tmp_path, [csv])
+
+
 def test_filter_off_runs_are_planned_separately_and_reuse_the_pickle(tmp_path):
     tokens = _tokens(2)
     _write_one_stage_csv(seed_dir(tmp_path, 0) / "2025.01.01.00.00.00.csv", tokens, 0.8)

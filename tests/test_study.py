@@ -7,7 +7,13 @@ import json
 import numpy as np
 import pytest
 
-from navsim_wajepa.study.metrics import goal_checks, group_masks, group_values, intervals_separate, over_training_seeds
+from navsim_wajepa.study.metrics import (
+    goal_checks,
+    group_masks,
+    group_values,
+    intervals_separate,
+    over_training_seeds,
+)
 from navsim_wajepa.study.protocol import PLANNER_KEYS, StudySettings, planner
 
 

@@ -38,11 +38,13 @@ imports ``navsim`` itself.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import logging
 import pickle
 import re
 import shlex
+import shutil
 import subprocess
 import sys
 from dataclasses import dataclass, field
@@ -55,7 +57,7 @@ import torch
 from .. import devkit
 from ..devkit import AbstractAgent, SensorConfig, Trajectory
 from ..fileio import atomic_write_bytes, atomic_write_text
-from .stats import format_table, sidecar_path, summarize_score_csvs
+from .stats import ScoreCSVError, format_table, read_score_csv, sidecar_path, summarize_score_csvs
 
 logger = logging.getLogger(__name__)
 
@@ -82,6 +84,8 @@ SUBMISSION_KEYS: Tuple[str, ...] = (
 SUBMISSION_FILE = "submission.pkl"
 PARTIAL_FILE = "trajectories.partial.pkl"
 FAILURES_FILE = "trajectory_failures.json"
+IDENTITY_FILE = "run_identity.json"  # what determines this folder's results (checkpoint, config, split, cache, devkit)
+SPLIT_TOKENS_FILE = "split_tokens.json"  # the split's stage-one / stage-two tokens, written with the trajectories
 FILTER_OFF_DIR = "filter_off"
 SUMMARY_STEM = "summary"
 REPLAY_AGENT_TARGET = "navsim_wajepa.eval.multiseed.PrecomputedTrajectoryAgent"
@@ -419,12 +423,29 @@ class SeedPlan:
     csvs_filter_off: Dict[int, Path] = field(default_factory=dict)
 
 
+def complete_seed_csv(directory: Path) -> Optional[Path]:
+    """``find_seed_csv``, counting only a CSV that parses as a complete NAVSIM score file (header,
+    per-scenario rows, summary row). A CSV cut short (NAVSIM killed while writing it) is renamed to
+    ``<name>.incomplete`` so that the seed is scored again."""
+    csv = find_seed_csv(directory)
+    if csv is None:
+        return None
+    try:
+        read_score_csv(str(csv))
+    except ScoreCSVError as error:
+        aside = csv.with_name(csv.name + ".incomplete")
+        csv.rename(aside)
+        logger.warning("%s is not a complete score CSV (%s); moved to %s, the seed is scored again", csv, error, aside.name)
+        return complete_seed_csv(directory)
+    return csv
+
+
 def plan_seeds(out_dir: Path, seeds: Sequence[int], with_filter_off: bool = False) -> SeedPlan:
     plan = SeedPlan(seeds=[int(s) for s in seeds], with_filter_off=with_filter_off)
     for seed in plan.seeds:
         directory = seed_dir(out_dir, seed)
-        csv = find_seed_csv(directory)
-        off_csv = find_seed_csv(directory / FILTER_OFF_DIR) if with_filter_off else None
+        csv = complete_seed_csv(directory)
+        off_csv = complete_seed_csv(directory / FILTER_OFF_DIR) if with_filter_off else None
         has_csv, has_off_csv = csv is not None, off_csv is not None
         if has_csv:
             plan.csvs[seed] = csv
@@ -685,6 +706,122 @@ def _check_metric_cache(path: str) -> None:
         )
 
 
+def _file_identity(path: Optional[str]) -> Optional[Dict[str, Any]]:
+    """Path, size, mtime and a SHA-256 of the first and last MiB: a changed checkpoint is noticed
+    without reading gigabytes."""
+    if not path:
+        return None
+    file = Path(path).expanduser()
+    if not file.is_file():
+        return {"path": str(path), "exists": False}
+    stat = file.stat()
+    digest = hashlib.sha256()
+    with open(file, "rb") as handle:
+        digest.update(handle.read(1 << 20))
+        if stat.st_size > 2 << 20:
+            handle.seek(-(1 << 20), 2)
+            digest.update(handle.read())
+    return {"path": str(file.resolve()), "size": stat.st_size, "mtime_ns": stat.st_mtime_ns,
+            "sha256_head_tail": digest.hexdigest()}
+
+
+def _metric_cache_identity(path: str) -> Dict[str, Any]:
+    """The metric cache's path and its metadata listing (NAVSIM's ``metadata/*.csv`` name every entry)."""
+    metadata = Path(path) / "metadata"
+    files = sorted(metadata.glob("*.csv")) if metadata.is_dir() else []
+    digest = hashlib.sha256()
+    for file in files:
+        digest.update(file.name.encode())
+        digest.update(file.read_bytes())
+    return {"path": str(Path(path).resolve()), "metadata_files": len(files), "metadata_sha256": digest.hexdigest()}
+
+
+def run_identity(cfg: Any, overrides: Sequence[str], split: str, protocol: str, metric_cache_path: Optional[str],
+                 navsim_commit_id: Optional[str]) -> Dict[str, Any]:
+    """What determines a ``wajepa score`` folder's trajectories and scores."""
+    from omegaconf import OmegaConf
+
+    agent = OmegaConf.to_container(cfg.agent, resolve=True) if "agent" in cfg else None
+    return {
+        "checkpoint": _file_identity(OmegaConf.select(cfg, "agent.checkpoint_path", default=None)),
+        "agent": agent,
+        "split": split,
+        "protocol": protocol,
+        "metric_cache": _metric_cache_identity(metric_cache_path) if metric_cache_path else None,
+        "navsim_commit": navsim_commit_id,
+        "scorer_overrides": sorted(o for o in overrides if not _is_agent_override(o)),
+    }
+
+
+def identity_changes(old: Dict[str, Any], new: Dict[str, Any]) -> List[str]:
+    """One line per top-level field that differs (the checkpoint's content, the agent config, ...)."""
+    def short(value: Any) -> str:
+        text = json.dumps(value, sort_keys=True, default=str)
+        return text if len(text) <= 160 else text[:157] + "..."
+
+    return [f"{key}: {short(old.get(key))} -> {short(new.get(key))}" for key in sorted(set(old) | set(new))
+            if old.get(key) != new.get(key)]
+
+
+def _has_results(out_dir: Path) -> bool:
+    return any(out_dir.glob("seed_*/*.csv")) or any(out_dir.glob(f"seed_*/{SUBMISSION_FILE}")) or (out_dir / PARTIAL_FILE).is_file()
+
+
+def check_identity(out_dir: Path, identity: Dict[str, Any], overwrite: bool, resume: bool) -> List[str]:
+    """Compare ``out_dir``'s recorded identity with this run's; returns the changes it accepted.
+    Without a record or with a differing one, earlier results are an error unless ``overwrite``
+    (they are deleted and redone) or ``resume`` (they are kept, and the changes are recorded)."""
+    path = out_dir / IDENTITY_FILE
+    recorded = json.loads(path.read_text()) if path.is_file() else None
+    changes = identity_changes(recorded, identity) if recorded is not None else ["no run_identity.json (an older run)"]
+    if _has_results(out_dir) and (recorded is None or changes):
+        if overwrite:
+            for seed_folder in out_dir.glob("seed_*"):
+                shutil.rmtree(seed_folder)
+            for name in (PARTIAL_FILE, FAILURES_FILE, SPLIT_TOKENS_FILE):
+                (out_dir / name).unlink(missing_ok=True)
+            logger.warning("--overwrite: deleted the earlier results in %s (%s)", out_dir, "; ".join(changes))
+            changes = []
+        elif resume:
+            logger.warning("--resume: keeping earlier results in %s although %s", out_dir, "; ".join(changes))
+        else:
+            raise ScoringError(
+                f"{out_dir} holds results of another run; what changed: " + "; ".join(changes)
+                + ". Pass --overwrite to delete them and score again, or --resume to keep them anyway")
+    else:
+        changes = []
+    atomic_write_text(path, json.dumps(identity, indent=2, sort_keys=True, default=str) + "\n")
+    return changes
+
+
+def split_token_count(out_dir: Path) -> Optional[int]:
+    record = Path(out_dir) / SPLIT_TOKENS_FILE
+    return len(json.loads(record.read_text())["stage_one"]) if record.is_file() else None
+
+
+def check_scored_tokens(out_dir: Path, csvs: Sequence[Path], allow_missing: bool) -> Optional[int]:
+    """Every stage-one token of the split must have a row in every seed's CSV: NAVSIM's one-stage
+    script silently scores only the tokens its metric cache holds. Returns the split's token count."""
+    record = out_dir / SPLIT_TOKENS_FILE
+    if not record.is_file():
+        logger.warning("%s is missing (trajectories from an older run): the scored tokens are not checked", record)
+        return None
+    failures = json.loads((out_dir / FAILURES_FILE).read_text()) if (out_dir / FAILURES_FILE).is_file() else {}
+    expected = set(json.loads(record.read_text())["stage_one"])
+    for csv in csvs:
+        scored = read_score_csv(str(csv)).tokens
+        missing = sorted(expected - scored)
+        if not missing:
+            continue
+        message = (f"{csv} scored {len(expected) - len(missing)} of the split's {len(expected)} tokens; missing, e.g. "
+                   f"{missing[:3]}" + (f" ({sum(t in failures for t in missing)} of them failed to load)" if failures else "")
+                   + ". Is the metric cache complete for this split? (rebuild it with run_metric_caching.py)")
+        if not allow_missing:
+            raise ScoringError(message + " Pass --allow-missing-tokens to summarise the subset anyway")
+        logger.warning("SUBSET SCORED: %s", message)
+    return len(expected)
+
+
 def _pick_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -740,6 +877,7 @@ def compute_trajectories_with_devkit(
         agent, dataset, seeds, batch_size=args.batch_size, num_workers=args.loader_workers,
         progress=not args.no_progress, done=done, on_batch=checkpoint, fail_fast=args.fail_fast,
     )
+    atomic_write_text(out_dir / SPLIT_TOKENS_FILE, json.dumps({"split": split, "stage_one": first_stage, "stage_two": second_stage}) + "\n")
     team = TeamInfo(args.team_name, args.authors, args.email, args.institution, args.country)
     submissions = seed_submissions(poses, seeds, first_stage, second_stage, agent._trajectory_sampling, team)
     for seed, submission in submissions.items():
@@ -797,6 +935,13 @@ def _parser() -> argparse.ArgumentParser:
                         help="label of the evaluator: EPDMS (>= 359c7f7) or EPDMS* (before the human-filter fix); "
                         "auto detects it from the installed devkit")
     parser.add_argument("--trajectories-only", action="store_true", help="write the per-seed submission pickles, do not score")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="the folder holds results of another checkpoint, config, split, metric cache or devkit: "
+                        "delete them and score again")
+    parser.add_argument("--resume", action="store_true",
+                        help="keep the folder's earlier results even though what determines them changed (recorded)")
+    parser.add_argument("--allow-missing-tokens", action="store_true",
+                        help="summarise even if a CSV lacks some of the split's tokens (a loud warning instead of an error)")
     parser.add_argument("--fail-fast", action="store_true", help="stop at the first token whose input fails to load")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--quiet-navsim", action="store_true", help="do not echo NAVSIM's output (it is always in the log)")
@@ -851,6 +996,13 @@ def _score(args: argparse.Namespace, overrides: List[str]) -> int:
     seeds = [int(s) for s in seeds]
     if not _distinct_seeds(seeds):
         raise ScoringError(f"--seeds has duplicates: {seeds}")
+    if args.overwrite and args.resume:
+        raise ScoringError("--overwrite and --resume exclude each other")
+    metric_cache_path = _resolved(cfg, "metric_cache_path")
+    root = navsim_source_root()
+    commit = navsim_commit(root)
+    identity = run_identity(cfg, overrides, split, protocol, None if args.trajectories_only else metric_cache_path, commit)
+    accepted_changes = check_identity(out_dir, identity, args.overwrite, args.resume)
     plan = plan_seeds(out_dir, seeds, with_filter_off=args.with_filter_off)
     print(f"wajepa score: split {split} ({protocol}), seeds {seeds}; to sample: {plan.need_trajectories}, "
           f"to score: {plan.need_scoring}" + (f", filter-off: {plan.need_scoring_filter_off}" if args.with_filter_off else ""))
@@ -861,12 +1013,9 @@ def _score(args: argparse.Namespace, overrides: List[str]) -> int:
         print(f"wajepa score: submission pickles in {out_dir}/seed_<k>/{SUBMISSION_FILE}")
         return 0
 
-    metric_cache_path = _resolved(cfg, "metric_cache_path")
     if plan.need_scoring or plan.need_scoring_filter_off:
         _check_metric_cache(metric_cache_path)
-    root = navsim_source_root()
     variant = detect_epdms_variant(root) if args.epdms_variant == "auto" else args.epdms_variant
-    commit = navsim_commit(root)
     human_filter = bool(OmegaConf.select(cfg, "scorer.config.human_penalty_filter", default=None))
     module = NAVSIM_MAIN_MODULES[protocol]
 
@@ -882,6 +1031,9 @@ def _score(args: argparse.Namespace, overrides: List[str]) -> int:
             "metric_cache_path": metric_cache_path,
             "submission": str(seed_dir(out_dir, seed) / SUBMISSION_FILE),
             "human_penalty_filter": False if filter_off else human_filter,
+            "checkpoint": identity["checkpoint"],
+            "split_tokens": split_token_count(out_dir),
+            "accepted_changes": accepted_changes,
         }
 
     def score_seed(seed: int, output_dir: Path, filter_off: bool) -> Path:
@@ -897,6 +1049,7 @@ def _score(args: argparse.Namespace, overrides: List[str]) -> int:
     main_csvs, off_csvs = execute_plan(
         out_dir, plan, lambda todo: compute_trajectories_with_devkit(cfg, protocol, out_dir, todo, args), score_seed
     )
+    check_scored_tokens(out_dir, list(main_csvs) + list(off_csvs), args.allow_missing_tokens)
     # A run interrupted between NAVSIM's CSV and our sidecar leaves a CSV without metadata.
     for filter_off, csvs in ((False, main_csvs), (True, off_csvs)):
         for seed, csv in zip(plan.seeds, csvs):

@@ -417,6 +417,25 @@ def _check_same_split(files: Sequence[ScoreFile]) -> str:
     return next(iter(names)) if names else f"unnamed split ({_token_set_label(reference)})"
 
 
+def _check_distinct_seeds(files: Sequence[ScoreFile]) -> None:
+    """One file per seed: the same CSV twice, or two CSVs whose sidecars name the same seed, would
+    count a seed twice (n too large, spread too small)."""
+    by_path: Dict[str, str] = {}
+    by_seed: Dict[int, str] = {}
+    for f in files:
+        real = os.path.realpath(f.path)
+        if real in by_path:
+            raise ScoreCSVError(f"the same score CSV is given twice: {by_path[real]} and {f.path}; give one CSV per seed")
+        by_path[real] = f.path
+        seed = f.metadata.get("seed")
+        if seed is None:
+            continue
+        if int(seed) in by_seed:
+            raise ScoreCSVError(f"seed {seed} is given twice: {by_seed[int(seed)]} and {f.path} (their sidecars both say "
+                                f"seed {seed}); give one CSV per seed, e.g. the newest of each seed_<k> folder")
+        by_seed[int(seed)] = f.path
+
+
 def _check_filter_group(files: Sequence[ScoreFile], expected: bool) -> None:
     for f in files:
         if f.human_penalty_filter is None or f.human_penalty_filter == expected:
@@ -444,9 +463,13 @@ class ScoreSummary:
     stats_by_metric: Dict[str, SeedStats]
     values_by_metric: Dict[str, List[float]]
     failed_scenarios: Dict[str, int]
+    scored_tokens: int = 0  # per-scenario rows of each file (the same in all: checked)
+    split_tokens: Optional[int] = None  # how many the split has, where the sidecars record it
 
     def meta(self) -> Dict[str, Any]:
         return {
+            "scored_tokens": self.scored_tokens,
+            "split_tokens": self.split_tokens,
             "protocol": self.protocol,
             "split": self.split,
             "score": self.score_name,
@@ -483,6 +506,8 @@ def summarize_score_csvs(
         )
     _check_filter_group(main_files, expected=True)
     _check_filter_group(off_files, expected=False)
+    _check_distinct_seeds(main_files)
+    _check_distinct_seeds(off_files)
 
     variant = next((f.epdms_variant for f in every_file if f.epdms_variant), None)
     score_name = "PDMS" if protocol == V1_PDMS else (variant or "EPDMS")
@@ -503,6 +528,8 @@ def summarize_score_csvs(
         stats_by_metric={name: seed_statistics(v) for name, v in values_by_metric.items()},
         values_by_metric=values_by_metric,
         failed_scenarios={f.path: f.num_failed for f in every_file},
+        scored_tokens=len(main_files[0].tokens),
+        split_tokens=next((int(f.metadata["split_tokens"]) for f in every_file if f.metadata.get("split_tokens") is not None), None),
     )
 
 
@@ -548,8 +575,10 @@ def format_table(
             lines.append(f"| {label} | " + " | ".join(render(stats_by_metric[n], decimals) for n in names) + " |")
         if meta:
             lines.append("")
+            scored, total = meta.get("scored_tokens"), meta.get("split_tokens")
+            tokens = "" if scored is None else f", {scored} scored tokens" + ("" if total is None else f" of the split's {total}")
             lines.append(
-                f"{meta.get('score', 'score')} over seeds; protocol {meta.get('protocol')}, split {meta.get('split')}, "
+                f"{meta.get('score', 'score')} over seeds; protocol {meta.get('protocol')}, split {meta.get('split')}{tokens}, "
                 f"values x{meta.get('scale', 1):g}."
             )
         return "\n".join(lines) + "\n"

@@ -31,7 +31,7 @@ def _table(results: Mapping[str, Any], groups, metric: str, decimals: int) -> Li
     counts = results["world"]["test_scenes_per_group"]
     head = "| planner | " + " | ".join(f"{g} (n={counts[g]})" for g in groups) + " |"
     lines = [head, "|---" * (len(groups) + 1) + "|"]
-    for key, planner in results["planners"].items():
+    for planner in results["planners"].values():
         n_runs = len(planner["runs"])
         cells = [_cell(planner["summary"][g][metric], decimals) for g in groups]
         lines.append(f"| {planner['label']} ({n_runs} run{'s' if n_runs > 1 else ''}) | " + " | ".join(cells) + " |")
