@@ -174,6 +174,46 @@ def test_initialize_with_a_wrong_checkpoint_fails_and_names_the_keys(tmp_path):
         WAJEPAAgent(SAMPLING, cfg, checkpoint_path=str(tmp_path / "garbage.ckpt")).initialize()
 
 
+@pytest.mark.parametrize("bad", [0.0, float("nan")])
+def test_normalisation_statistics_of_zero_or_nan_are_refused_where_they_enter(tmp_path, bad):
+    with pytest.raises(ValueError, match=r"agent config: action_std\[1\]"):
+        WAJEPAAgent(SAMPLING, tiny_agent_config(action_std=[1.0, bad, 0.2]))
+    trained = WAJEPAAgent(SAMPLING, tiny_agent_config())
+    trained.normalizer.std[3, 2] = bad  # a checkpoint written with broken statistics
+    ckpt = tmp_path / "broken.ckpt"
+    _save_lightning_checkpoint(trained, ckpt)
+    with pytest.raises(ValueError, match=r"broken\.ckpt.*action_std\[3, 2\]"):
+        WAJEPAAgent(SAMPLING, tiny_agent_config(), checkpoint_path=str(ckpt)).initialize()
+
+
+def test_action_stats_validates_its_arguments_and_names_the_log_and_frame_of_bad_data(tmp_path, capsys):
+    import pickle
+
+    from navsim_wajepa.agent.normalization import action_stats_cli
+
+    write_openscene_tree(tmp_path / "data", num_frames={"log_a": 20})
+    logs_dir = tmp_path / "data" / "navsim_logs" / "mini"
+    for flag, value in (("--num-poses", "-3"), ("--frame-interval", "0"), ("--num-history", "0")):
+        with pytest.raises(SystemExit):
+            action_stats_cli(["--logs", str(logs_dir), flag, value])
+        assert f"{flag} must be a positive integer" in capsys.readouterr().err
+    assert action_stats_cli(["--logs", str(logs_dir), "--num-poses", "100"]) == 1
+    assert "the longest has 20" in capsys.readouterr().err
+    log = logs_dir / "log_a.pkl"
+    frames = pickle.loads(log.read_bytes())
+    frames[7]["ego2global_translation"] = np.array([np.nan, 0.0, 0.0])
+    frames[7]["ego2global"][0, 3] = np.nan
+    log.write_bytes(pickle.dumps(frames))
+    assert action_stats_cli(["--logs", str(logs_dir)]) == 1
+    assert "log_a.pkl: non-finite ego pose at frame 7" in capsys.readouterr().err
+
+
+def test_action_stats_says_when_it_clamps_the_std_of_a_stationary_log():
+    stationary = [np.zeros((8, 3)) for _ in range(4)]
+    stats = compute_action_stats(stationary)
+    assert len(stats["clamped"]) == 24 and stats["action_std"][0] == [stats["min_std"]] * 3
+
+
 def test_sample_trajectories_treats_seeds_as_a_batch_axis(logs):
     agent = WAJEPAAgent(SAMPLING, tiny_agent_config()).double()
     with torch.no_grad():

@@ -34,7 +34,7 @@ from ..train.optim import build_optimizer
 from .callbacks import SOFTWARE_KEY, EMATargetCallback, LossTermsCallback
 from .config import WAJEPAAgentConfig
 from .features import WAJEPAFeatureBuilder
-from .normalization import ActionNormalizer
+from .normalization import ActionNormalizer, validate_action_stats
 from .targets import WAJEPATargetBuilder
 
 logger = logging.getLogger(__name__)
@@ -109,6 +109,10 @@ class WAJEPAAgent(AbstractAgent):
     def _check_normalisation(self, state: Dict[str, Tensor]) -> None:
         """The checkpoint's trajectory statistics win (the model was trained with them); say so
         when the config disagrees rather than scoring with the wrong Norm^-1 in silence."""
+        saved_mean, saved_std = state.get("normalizer.mean"), state.get("normalizer.std")
+        if saved_mean is not None and saved_std is not None:
+            validate_action_stats(saved_mean.double().numpy(), saved_std.double().numpy(),
+                                  f"checkpoint {self._checkpoint_path} (normalizer.mean / normalizer.std)")
         for name in ("mean", "std"):
             saved, configured = state.get(f"normalizer.{name}"), getattr(self.normalizer, name)
             if saved is not None and saved.shape == configured.shape and not torch.allclose(saved, configured):
