@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -59,6 +60,37 @@ def test_resume_from_a_checkpoint_reproduces_the_next_losses_exactly(data_root, 
     np.testing.assert_array_equal(np.asarray(first["losses"]), np.asarray(full["losses"][:n_first]))
     np.testing.assert_array_equal(np.asarray(resumed["losses"]), np.asarray(full["losses"][n_first:]))
     assert "val/delta_dir" in full["val"] and "val/r_delta" in full["val"]
+
+
+def test_resume_with_max_steps_is_exact_mid_epoch_and_at_an_epoch_boundary(data_root, tmp_path, capsys):
+    from navsim_wajepa.train.pretrain import pretrain_cli
+
+    common = {"optim.total_steps": 50, "optim.warmup_steps": 2, "trainer.max_epochs": 100,
+              "trainer.check_val_every_n_epoch": 1000}
+    one_epoch = run_pretrain(compose_config(tiny_overrides(data_root, tmp_path / "epoch", **{
+        **common, "trainer.max_epochs": 1, "trainer.max_steps": -1}), "pretrain_tiny"))
+    per_epoch = len(one_epoch["losses"])
+    assert per_epoch >= 3
+    total = 2 * per_epoch + 1
+    full = run_pretrain(compose_config(tiny_overrides(data_root, tmp_path / "full", **common, **{
+        "trainer.max_steps": total}), "pretrain_tiny"))["losses"]
+    for stop in (per_epoch + 1, per_epoch):  # mid-epoch, then exactly at the end of an epoch
+        part = run_pretrain(compose_config(tiny_overrides(data_root, tmp_path / f"part{stop}", **common, **{
+            "trainer.max_steps": stop}), "pretrain_tiny"))
+        last = tmp_path / f"part{stop}" / "checkpoints" / "last.ckpt"
+        checkpoints = [last.with_name(f"epoch={stop // per_epoch}-step={stop}.ckpt")]  # Lightning's naming
+        shutil.copy(last, checkpoints[0])
+        out = tmp_path / f"resumed{stop}"
+        # Lightning's own checkpoint name, given as the CLI option that needs no Hydra quoting
+        assert pretrain_cli(["--config-name", "pretrain_tiny", "--resume", str(checkpoints[-1]),
+                             *tiny_overrides(data_root, out, **common, **{"trainer.max_steps": total})]) == 0
+        assert "Stage-1 checkpoint:" in capsys.readouterr().out
+        resumed = torch.load(sorted((out / "checkpoints").glob("last*.ckpt"))[-1], map_location="cpu", weights_only=False)
+        assert resumed["global_step"] == total
+        np.testing.assert_array_equal(np.asarray(part["losses"]), np.asarray(full[:stop]))
+        ours = run_pretrain(compose_config(tiny_overrides(data_root, tmp_path / f"again{stop}", **common, **{
+            "trainer.max_steps": total, "resume": f"'{checkpoints[-1]}'"}), "pretrain_tiny"))["losses"]
+        np.testing.assert_array_equal(np.asarray(ours), np.asarray(full[stop:]), err_msg=f"resumed at step {stop}")
 
 
 def test_two_process_cpu_ddp_run_completes(data_root, tmp_path):

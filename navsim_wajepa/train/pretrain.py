@@ -16,7 +16,7 @@ from __future__ import annotations
 import argparse
 import logging
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Tuple
+from typing import Any, Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 import pytorch_lightning as pl
@@ -123,19 +123,32 @@ class Stage1Module(pl.LightningModule):
 
 
 class EpochShuffleSampler(Sampler):
-    """Shuffles by (seed, epoch) so the data order survives a resume; Lightning calls
-    ``set_epoch``. Under DDP Lightning substitutes its DistributedSampler (also seeded)."""
+    """Shuffles by (seed, data epoch). With ``batches_done`` (a callable: batches already trained,
+    from the trainer's step counter), the position in the data comes from that count, not from
+    Lightning's epoch counter: a run resumed mid-epoch or at an epoch boundary, with or without
+    ``max_steps``, draws exactly the batches the uninterrupted run draws (Lightning does not
+    fast-forward a restarted map-style loader). Without it (e.g. under DDP, where Lightning
+    substitutes its seeded DistributedSampler) the order follows ``set_epoch``."""
 
-    def __init__(self, length: int, seed: int = 0, shuffle: bool = True):
+    def __init__(self, length: int, seed: int = 0, shuffle: bool = True, batch_size: int = 1,
+                 batches_done: Optional[Callable[[], int]] = None):
         self.length, self.seed, self.shuffle, self.epoch = length, seed, shuffle, 0
+        self.batch_size, self.batches_done = max(1, int(batch_size)), batches_done
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
 
+    def _order(self, epoch: int) -> List[int]:
+        return np.random.default_rng((self.seed, epoch)).permutation(self.length).tolist()
+
     def __iter__(self):
         if not self.shuffle:
             return iter(range(self.length))
-        return iter(np.random.default_rng((self.seed, self.epoch)).permutation(self.length).tolist())
+        per_epoch = self.length // self.batch_size  # full batches (the train loader drops the last)
+        if self.batches_done is None or per_epoch == 0:
+            return iter(self._order(self.epoch))
+        epoch, offset = divmod(int(self.batches_done()), per_epoch)
+        return iter(self._order(epoch)[offset * self.batch_size:per_epoch * self.batch_size])
 
     def __len__(self) -> int:
         return self.length
@@ -160,9 +173,15 @@ class ClipDataModule(pl.LightningDataModule):
             self.train_set, self.val_set = clip_datasets(**self.kw, val_fraction=self.val_fraction,
                                                          max_logs=self.max_logs)
 
+    def _batches_done(self) -> int:
+        trainer = self.trainer
+        return int(trainer.global_step) * int(trainer.accumulate_grad_batches) if trainer is not None else 0
+
     def _loader(self, dataset, shuffle: bool) -> DataLoader:
+        sampler = EpochShuffleSampler(len(dataset), self.seed, shuffle, self.batch_size,
+                                      batches_done=self._batches_done if shuffle else None)
         return DataLoader(
-            dataset, batch_size=self.batch_size, sampler=EpochShuffleSampler(len(dataset), self.seed, shuffle),
+            dataset, batch_size=self.batch_size, sampler=sampler,
             num_workers=self.num_workers, pin_memory=torch.cuda.is_available(), drop_last=shuffle,
             persistent_workers=self.num_workers > 0,
         )
@@ -252,9 +271,16 @@ def pretrain_cli(argv: Optional[List[str]] = None) -> int:
     )
     parser.add_argument("--config-name", default="pretrain", help="pretrain (paper) or pretrain_tiny (CPU smoke run)")
     parser.add_argument("--print-config", action="store_true", help="print the composed config and exit")
+    parser.add_argument("--resume", type=Path, default=None,
+                        help="resume from this checkpoint; any file name works, e.g. Lightning's 'epoch=1-step=14.ckpt' "
+                             "(the override form needs Hydra quoting: resume=\"'PATH'\")")
     parser.add_argument("overrides", nargs="*")
     args = parser.parse_args(argv)
     cfg = compose_config(args.overrides, args.config_name)
+    if args.resume is not None:
+        if not args.resume.is_file():
+            parser.error(f"--resume: no checkpoint file at {args.resume}")
+        cfg.resume = str(args.resume.resolve())  # set after composing: no override grammar to quote for
     if args.print_config:
         print(OmegaConf.to_yaml(cfg))
         return 0
