@@ -282,8 +282,15 @@ if not HAVE_NAVSIM:
             for camera_key, entry in camera_dict.items():
                 name = camera_key.lower()
                 if name in sensor_names:
+                    image_path = Path(sensor_blobs_path) / entry["data_path"]
+                    try:  # NAVSIM's own decode, with the file named when it fails
+                        image = np.array(Image.open(image_path))
+                    except FileNotFoundError:
+                        raise
+                    except OSError as error:
+                        raise OSError(f"camera {camera_key} image {image_path} is corrupt or truncated: {error}") from error
                     loaded[name] = Camera(
-                        image=np.array(Image.open(Path(sensor_blobs_path) / entry["data_path"])),
+                        image=image,
                         sensor2lidar_rotation=entry["sensor2lidar_rotation"],
                         sensor2lidar_translation=entry["sensor2lidar_translation"],
                         intrinsics=entry["cam_intrinsic"],

@@ -95,6 +95,21 @@ def _dataset(logs, agent, cache_path=None):
                                cache_path=cache_path, progress=False)
 
 
+def test_a_truncated_camera_jpeg_in_the_stage2_path_names_the_token_and_the_log(tmp_path):
+    from navsim_wajepa.data.cameras import CameraImageError
+
+    root = tmp_path / "openscene"
+    write_openscene_tree(root, num_frames={"log_a": 14}, image_size=(72, 128))
+    logs = OpenSceneLogs.from_data_root(root, "mini", scene_filter=SceneFilter(num_history_frames=4, num_future_frames=8,
+                                                                               frame_interval=20))
+    victim = sorted((root / "sensor_blobs" / "mini" / "log_a" / "CAM_F0").glob("*.jpg"))[3]  # a history frame
+    victim.write_bytes(victim.read_bytes()[:-40])
+    dataset = _dataset(logs, WAJEPAAgent(SAMPLING, tiny_agent_config(image_size=(32, 64))))
+    with pytest.raises(CameraImageError, match=r"token [0-9a-f]{16} of log log_a: .*truncated") as error:
+        dataset[0]
+    assert victim.name in str(error.value)  # the stand-in loader names the file; NAVSIM's own names none
+
+
 @pytest.mark.parametrize("camera_cache", ["uint8", "jpeg"])
 def test_navsim_shaped_training_loop_reduces_the_loss(logs, tmp_path, camera_cache):
     torch.manual_seed(0)

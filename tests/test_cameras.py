@@ -111,8 +111,9 @@ def test_torch_and_pil_resize_agree(monkeypatch):
 def test_bad_arrays_are_errors_naming_the_input():
     with pytest.raises(CameraImageError, match="front.*uint8.*float32"):
         preprocess_image(np.zeros((10, 20, 3), np.float32), name="front")
+    assert preprocess_image(np.zeros((10, 20), np.uint8), (8, 16), name="front").shape == (3, 8, 16)  # greyscale: converted
     with pytest.raises(CameraImageError, match="front.*\\(H, W, 3\\)"):
-        preprocess_image(np.zeros((10, 20), np.uint8), name="front")
+        preprocess_image(np.zeros((10, 20, 2), np.uint8), name="front")
     with pytest.raises(CameraImageError, match="front.*\\(H, W, 3\\)"):
         preprocess_image(np.zeros((3, 10, 20), np.uint8), name="front")
     with pytest.raises(ValueError, match="height, width"):
@@ -251,3 +252,28 @@ def test_decode_jpeg_payload_rejects_bad_lengths_and_shapes():
         decode_jpeg_payload(payload, lengths[:1])
     with pytest.raises(CameraImageError, match="payload image 1"):
         decode_jpeg_payload(payload, torch.tensor([int(lengths[0]), 50]))
+
+
+def test_greyscale_and_cmyk_jpegs_are_treated_alike_by_stage1_and_the_stage2_builders(tmp_path):
+    """Stage 1 decodes the file; Stage 2's builders get NAVSIM's np.array(Image.open(path))."""
+    from PIL import Image
+
+    from navsim_wajepa.data.cameras import FOUR_CHANNEL_MESSAGE, load_camera_image, preprocess_image
+
+    yy, xx = np.mgrid[0:72, 0:128]
+    rgb = np.stack([xx * 2, yy * 3, (xx + yy)], axis=-1).clip(0, 255).astype(np.uint8)  # smooth: JPEG-friendly
+    grey_path, cmyk_path = tmp_path / "grey.jpg", tmp_path / "cmyk.jpg"
+    Image.fromarray(rgb).convert("L").save(grey_path, quality=95)
+    Image.fromarray(rgb).convert("CMYK").save(cmyk_path, quality=95)
+    stage1 = load_camera_image(grey_path, (32, 64)).float()
+    stage2 = preprocess_image(np.array(Image.open(grey_path)), (32, 64), name=str(grey_path)).float()
+    assert stage1.shape == stage2.shape == (3, 32, 64)
+    assert (stage1 - stage2).abs().mean() < 2.0  # the same picture, within JPEG DCT-scaling tolerance
+    assert torch.equal(stage2[0], stage2[1]) and torch.equal(stage2[1], stage2[2])
+    messages = []
+    for read in (lambda: load_camera_image(cmyk_path, (32, 64)),
+                 lambda: preprocess_image(np.array(Image.open(cmyk_path)), (32, 64), name=str(cmyk_path))):
+        with pytest.raises(CameraImageError) as error:
+            read()
+        messages.append(str(error.value))
+    assert messages[0] == messages[1] == f"{cmyk_path} {FOUR_CHANNEL_MESSAGE}"

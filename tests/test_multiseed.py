@@ -332,6 +332,32 @@ def test_a_metric_cache_missing_tokens_is_an_error_and_the_summary_counts_the_sc
     assert "6 scored tokens of the split's 11" in write_summary(tmp_path, [csv])
 
 
+def test_tokens_that_failed_to_load_are_left_out_of_navsims_run_and_recorded_as_invalid(tmp_path):
+    from omegaconf import OmegaConf
+
+    from navsim_wajepa.eval.stats import read_score_csv
+
+    tokens = _tokens(5)
+    (tmp_path / multiseed.SPLIT_TOKENS_FILE).write_text(json.dumps({"split": "navtest", "stage_one": tokens, "stage_two": []}))
+    cfg = OmegaConf.create({"train_test_split": {"data_split": "test", "scene_filter": {
+        "_target_": "navsim.common.dataclasses.SceneFilter", "tokens": None, "log_names": ["log_a"]}}})
+    user = ["train_test_split=navtest", "hydra.searchpath=[pkg://navsim.planning.script.config.common,file:///my/configs]",
+            "metric_cache_path=/cache"]
+    overrides = multiseed.without_failed_tokens_overrides(cfg, user, tmp_path, failed=[tokens[1]])
+    assert "metric_cache_path=/cache" in overrides and "train_test_split=wajepa_scored_navtest" in overrides
+    searchpath = next(o for o in overrides if o.startswith("hydra.searchpath="))
+    assert "file:///my/configs" in searchpath and f"file://{(tmp_path / 'navsim_config').resolve()}" in searchpath
+    written = OmegaConf.load(tmp_path / "navsim_config" / "train_test_split" / "wajepa_scored_navtest.yaml")
+    assert list(written.scene_filter.tokens) == [t for t in tokens if t != tokens[1]]
+    assert written.scene_filter.log_names == ["log_a"] and written.data_split == "test"
+    # NAVSIM scored the other four; the failed one is added back as an invalid row
+    csv = _write_one_stage_csv(seed_dir(tmp_path, 0) / "2025.01.01.00.00.00.csv", [t for t in tokens if t != tokens[1]], 0.8)
+    assert multiseed.append_failed_rows(csv, [tokens[1]]) == 1
+    scored = read_score_csv(str(csv))
+    assert scored.tokens == set(tokens) and scored.num_failed == 1 and scored.values["score"] == pytest.approx(0.8)
+    assert multiseed.append_failed_rows(csv, [tokens[1]]) == 0  # idempotent
+
+
 def test_filter_off_runs_are_planned_separately_and_reuse_the_pickle(tmp_path):
     tokens = _tokens(2)
     _write_one_stage_csv(seed_dir(tmp_path, 0) / "2025.01.01.00.00.00.csv", tokens, 0.8)

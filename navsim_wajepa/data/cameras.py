@@ -91,6 +91,13 @@ class CameraImageError(ValueError):
     """A camera image is missing, corrupt or of an unexpected dtype/shape."""
 
 
+# Every reader says the same about 4-channel images (a CMYK JPEG or an RGBA file): Stage 1's JPEG
+# decoder, its array path, and the Stage-2 builders fed by NAVSIM's np.array(Image.open(path)).
+# Greyscale images are converted (the channel repeated) on every path.
+FOUR_CHANNEL_MESSAGE = ("has 4 channels (a CMYK JPEG or an RGBA image); WA-JEPA reads RGB camera images: convert the "
+                        "file to RGB, e.g. PIL's Image.open(path).convert('RGB').save(path)")
+
+
 def _check_size(size: Sequence[int]) -> ImageSize:
     if len(size) != 2 or int(size[0]) < 1 or int(size[1]) < 1:
         raise ValueError(f"image size must be (height, width) with both >= 1, got {tuple(size)}")
@@ -158,6 +165,10 @@ def _as_hwc_uint8(image: Any, name: str) -> np.ndarray:
         raise CameraImageError(f"{name}: expected an HxWx3 uint8 numpy array, got {type(image).__name__}")
     if image.dtype != np.uint8:
         raise CameraImageError(f"{name}: expected dtype uint8, got {image.dtype} (shape {image.shape})")
+    if image.ndim == 3 and image.shape[2] == 4:
+        raise CameraImageError(f"{name} {FOUR_CHANNEL_MESSAGE}")
+    if image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 1):  # greyscale, as the JPEG decoders convert it
+        image = np.repeat(image.reshape(image.shape[0], image.shape[1], 1), 3, axis=2)
     if image.ndim != 3 or image.shape[2] != 3 or image.shape[0] < 1 or image.shape[1] < 1:
         raise CameraImageError(f"{name}: expected shape (H, W, 3) RGB, got {image.shape}")
     return image
@@ -213,7 +224,9 @@ def decode_jpeg_to_size(
     height, width = _check_size(size)
     try:
         if simplejpeg is not None:
-            full_height, full_width, _, _ = simplejpeg.decode_jpeg_header(data)
+            full_height, full_width, colorspace, _ = simplejpeg.decode_jpeg_header(data)
+            if colorspace in ("CMYK", "YCCK"):
+                raise CameraImageError(f"{source} {FOUR_CHANNEL_MESSAGE}")
             reduction = _dct_reduction(full_height, full_width, height, width)
             # libjpeg-turbo picks the smallest scale n/8 whose output is >= these sizes: exactly 1/reduction.
             decoded = simplejpeg.decode_jpeg(
@@ -225,11 +238,15 @@ def decode_jpeg_to_size(
             )
         else:
             pil_image = Image.open(io.BytesIO(bytes(data)))
+            if pil_image.mode in ("CMYK", "RGBA"):
+                raise CameraImageError(f"{source} {FOUR_CHANNEL_MESSAGE}")
             full_width, full_height = pil_image.size
             reduction = _dct_reduction(full_height, full_width, height, width)
             # draft() picks the largest reduction in {1, 2, 4, 8} still >= the requested size.
             pil_image.draft("RGB", (-(-full_width // reduction), -(-full_height // reduction)))
             decoded = np.asarray(pil_image.convert("RGB"))
+    except CameraImageError:
+        raise
     except (ValueError, OSError, SyntaxError) as error:
         raise CameraImageError(f"corrupt or unreadable JPEG {source}: {error}") from error
     reduction = int(round(full_width / decoded.shape[1]))
@@ -241,7 +258,11 @@ def _decode_full(data: Union[bytes, bytearray, memoryview, np.ndarray], source: 
     """Full-resolution RGB decode, as NAVSIM's ``np.array(Image.open(path))``."""
     try:
         pil_image = Image.open(io.BytesIO(bytes(data)))
+        if pil_image.mode in ("CMYK", "RGBA"):
+            raise CameraImageError(f"{source} {FOUR_CHANNEL_MESSAGE}")
         return np.array(pil_image.convert("RGB") if pil_image.mode != "RGB" else pil_image)
+    except CameraImageError:
+        raise
     except (ValueError, OSError, SyntaxError) as error:
         raise CameraImageError(f"corrupt or unreadable image {source}: {error}") from error
 

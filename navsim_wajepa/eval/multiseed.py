@@ -57,7 +57,14 @@ import torch
 from .. import devkit
 from ..devkit import AbstractAgent, SensorConfig, Trajectory
 from ..fileio import atomic_write_bytes, atomic_write_text
-from .stats import ScoreCSVError, format_table, read_score_csv, sidecar_path, summarize_score_csvs
+from .stats import (
+    ALL_SUMMARY_TOKENS,
+    ScoreCSVError,
+    format_table,
+    read_score_csv,
+    sidecar_path,
+    summarize_score_csvs,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -572,6 +579,55 @@ def scoring_overrides(
     return kept + extra
 
 
+SCORED_SPLIT_PREFIX = "wajepa_scored_"
+
+
+def without_failed_tokens_overrides(cfg: Any, user_overrides: Sequence[str], out_dir: Path,
+                                    failed: Iterable[str]) -> List[str]:
+    """Overrides that make NAVSIM score the split without the tokens whose inputs failed to load.
+
+    NAVSIM's one-stage main (359c7f7) cannot record a failing token: the NaN row it makes breaks its
+    final ``np.stack`` of the weighted metrics and the whole run dies. So the failed tokens are left
+    out of NAVSIM's run (a copy of the split's config with an explicit token list, written to
+    ``out_dir/navsim_config``) and added back as ``valid=False`` rows by ``append_failed_rows``."""
+    from omegaconf import OmegaConf
+
+    split_cfg = OmegaConf.to_container(cfg.train_test_split, resolve=True)
+    record = json.loads((Path(out_dir) / SPLIT_TOKENS_FILE).read_text())
+    failed = set(failed)
+    split_cfg["scene_filter"]["tokens"] = [t for t in record["stage_one"] if t not in failed]
+    name = SCORED_SPLIT_PREFIX + re.sub(r"[^\w-]", "_", str(record["split"]))
+    config_root = Path(out_dir) / "navsim_config"
+    atomic_write_text(config_root / "train_test_split" / f"{name}.yaml", OmegaConf.to_yaml(OmegaConf.create(split_cfg)))
+    kept, searchpath = [], []
+    for override in user_overrides:
+        key = override_key(override)
+        if key == "hydra.searchpath":
+            searchpath = [p.strip() for p in override.split("=", 1)[1].strip().strip("[]").split(",") if p.strip()]
+        elif key != "train_test_split":
+            kept.append(override)
+    searchpath = searchpath or ["pkg://navsim.planning.script.config.common"]
+    return kept + [f"hydra.searchpath=[{','.join(searchpath + [f'file://{config_root.resolve()}'])}]",
+                   f"train_test_split={name}"]
+
+
+def append_failed_rows(csv_path: Path, failed: Sequence[str]) -> int:
+    """Add a ``valid=False`` row (metrics empty) for each failed token that NAVSIM's CSV lacks,
+    before its summary row, and mark the summary row invalid, as NAVSIM does for a failing agent.
+    Written atomically; returns how many rows were added."""
+    import pandas as pd
+
+    frame = pd.read_csv(csv_path, dtype={"token": str}, index_col=0)
+    missing = [t for t in failed if t not in set(frame["token"])]
+    if not missing:
+        return 0
+    is_summary = frame["token"].isin(ALL_SUMMARY_TOKENS)
+    rows = pd.DataFrame({"token": missing, "valid": False})
+    combined = pd.concat([frame[~is_summary], rows, frame[is_summary].assign(valid=False)], ignore_index=True)
+    atomic_write_text(csv_path, combined.to_csv())
+    return len(missing)
+
+
 def run_navsim_main(module: str, overrides: Sequence[str], log_path: Path, echo: bool = True) -> None:
     """``python -m <module> <overrides>`` in this interpreter; output to ``log_path`` (and stdout)."""
     command = [sys.executable, "-m", module, *overrides]
@@ -1038,11 +1094,23 @@ def _score(args: argparse.Namespace, overrides: List[str]) -> int:
 
     def score_seed(seed: int, output_dir: Path, filter_off: bool) -> Path:
         submission = seed_dir(out_dir, seed) / SUBMISSION_FILE
-        run_navsim_main(module, scoring_overrides(overrides, submission, output_dir, filter_off),
+        failures_file = out_dir / FAILURES_FILE
+        failed = sorted(json.loads(failures_file.read_text())) if failures_file.is_file() else []
+        navsim_overrides = list(overrides)
+        if failed:
+            if protocol != "one-stage":
+                raise ScoringError(f"{len(failed)} token(s) failed to load ({failures_file}); NAVSIM's two-stage scorer "
+                                   "cannot score a split with missing stage-one tokens: repair the inputs or drop the "
+                                   "tokens from the split, then delete the seed folders and rerun")
+            navsim_overrides = without_failed_tokens_overrides(cfg, overrides, out_dir, failed)
+        run_navsim_main(module, scoring_overrides(navsim_overrides, submission, output_dir, filter_off),
                         output_dir / "navsim_score.log", echo=not args.quiet_navsim)
         csv = find_seed_csv(output_dir)
         if csv is None:
             raise ScoringError(f"seed {seed}: NAVSIM finished but wrote no CSV in {output_dir}")
+        if failed:
+            added = append_failed_rows(csv, failed)
+            logger.warning("seed %d: %d token(s) that failed to load are recorded as valid=False in %s", seed, added, csv)
         write_seed_metadata(csv, seed_metadata(seed, filter_off))
         return csv
 

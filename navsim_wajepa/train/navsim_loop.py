@@ -23,6 +23,7 @@ from torch import Tensor
 from torch.utils.data import Dataset
 from tqdm.auto import tqdm
 
+from ..data.cameras import CameraImageError
 from ..fileio import atomic_path
 
 FeatureTarget = Tuple[Dict[str, Tensor], Dict[str, Tensor]]
@@ -107,10 +108,16 @@ class SceneFeatureDataset(Dataset):
         return all((d / f"{b.get_unique_name()}.gz").exists() for b in self._feature_builders + self._target_builders)
 
     def _compute(self, i: int) -> Tuple[Dict[str, Dict[str, Tensor]], Dict[str, Dict[str, Tensor]]]:
-        scene = self._scenes[i][2]()
-        agent_input = scene.get_agent_input()
-        feats = {b.get_unique_name(): b.compute_features(agent_input) for b in self._feature_builders}
-        targs = {b.get_unique_name(): b.compute_targets(scene) for b in self._target_builders}
+        log_name, token, load_scene = self._scenes[i]
+        try:
+            scene = load_scene()
+            agent_input = scene.get_agent_input()
+            feats = {b.get_unique_name(): b.compute_features(agent_input) for b in self._feature_builders}
+            targs = {b.get_unique_name(): b.compute_targets(scene) for b in self._target_builders}
+        except FileNotFoundError:
+            raise
+        except OSError as error:  # e.g. PIL's "image file is truncated", which names no file
+            raise CameraImageError(f"token {token} of log {log_name}: unreadable sensor data: {error}") from error
         return feats, targs
 
     def _cache(self, i: int) -> None:
