@@ -95,6 +95,11 @@ def _dataset(logs, agent, cache_path=None):
                                cache_path=cache_path, progress=False)
 
 
+def test_an_unknown_camera_is_named_before_any_checkpoint_is_read():
+    with pytest.raises(ValueError, match=r"cameras: \['cam_x'\] not among NAVSIM's cameras"):
+        tiny_agent_config(cameras=("cam_f0", "cam_x"))
+
+
 def test_a_truncated_camera_jpeg_in_the_stage2_path_names_the_token_and_the_log(tmp_path):
     from navsim_wajepa.data.cameras import CameraImageError
 

@@ -358,6 +358,41 @@ def test_tokens_that_failed_to_load_are_left_out_of_navsims_run_and_recorded_as_
     assert multiseed.append_failed_rows(csv, [tokens[1]]) == 0  # idempotent
 
 
+def test_a_metric_cache_of_another_split_is_named_as_such(tmp_path):
+    cache = tmp_path / "cache"
+    (cache / "metadata").mkdir(parents=True)
+    (cache / "metadata" / "cache.csv").write_text("file_name\n" + "".join(
+        f"{cache}/log_x/unknown/{t}/metric_cache.pkl\n" for t in _tokens(3)))
+    assert multiseed.metric_cache_tokens(str(cache)) == set(_tokens(3))
+    with pytest.raises(ScoringError, match="none of them among split navtest's 2: it was built for another split"):
+        multiseed._check_metric_cache(str(cache), "navtest", ["ffffffffffffffff", "eeeeeeeeeeeeeeee"])
+    multiseed._check_metric_cache(str(cache), "navtest", _tokens(2))  # overlapping: fine
+
+
+def test_seed_ranges_written_high_to_low_are_named_empty():
+    import argparse
+
+    with pytest.raises(argparse.ArgumentTypeError, match="the range '3-1' is empty"):
+        multiseed.parse_seeds("3-1")
+    assert multiseed.parse_seeds("0-2,5") == [0, 1, 2, 5]
+
+
+def test_navsim_child_is_asked_to_die_with_its_parent(tmp_path):
+    import subprocess
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        pytest.skip("PR_SET_PDEATHSIG is Linux-only")
+    # a child that prints its parent-death signal (prctl PR_GET_PDEATHSIG = 2)
+    probe = ("import ctypes,signal;v=ctypes.c_int();ctypes.CDLL(None).prctl(2,ctypes.byref(v),0,0,0);"
+             "print(v.value)")
+    out = subprocess.run([sys.executable, "-c", probe], preexec_fn=multiseed._die_with_parent,
+                         capture_output=True, text=True, check=True).stdout
+    import signal
+
+    assert int(out) == int(signal.SIGTERM)
+
+
 def test_filter_off_runs_are_planned_separately_and_reuse_the_pickle(tmp_path):
     tokens = _tokens(2)
     _write_one_stage_csv(seed_dir(tmp_path, 0) / "2025.01.01.00.00.00.csv", tokens, 0.8)

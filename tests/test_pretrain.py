@@ -93,6 +93,16 @@ def test_resume_with_max_steps_is_exact_mid_epoch_and_at_an_epoch_boundary(data_
         np.testing.assert_array_equal(np.asarray(ours), np.asarray(full[stop:]), err_msg=f"resumed at step {stop}")
 
 
+def test_no_clips_says_why_when_the_camera_folder_is_missing(tmp_path):
+    from navsim_wajepa.train.pretrain import clip_datasets
+
+    root = tmp_path / "data"
+    write_openscene_tree(root, num_frames={"log_a": 14})
+    shutil.rmtree(root / "sensor_blobs")
+    with pytest.raises((ValueError, FileNotFoundError), match="sensor_blobs"):
+        clip_datasets(str(root), "mini", ["cam_f0"], 4, 8, (32, 64))
+
+
 def test_two_process_cpu_ddp_run_completes(data_root, tmp_path):
     out = tmp_path / "ddp"
     args = [sys.executable, "-m", "navsim_wajepa.cli", "pretrain", "--config-name", "pretrain_tiny",

@@ -287,6 +287,15 @@ def test_make_world_refuses_to_replace_data_it_did_not_write_unless_overwrite(tm
     assert real_maps.read_text() == "precious" and other_split.read_text() == "precious"  # maps=False: not touched
 
 
+def test_make_world_works_without_simplejpeg(tmp_path, monkeypatch):
+    from navsim_wajepa.data import cameras
+
+    monkeypatch.setattr(cameras, "simplejpeg", None)  # a NAVSIM environment without it: PIL writes the JPEGs
+    info = write_world(tmp_path / "w", split="mini", **SMALL_WORLD)
+    image = next((info.sensor_dir / info.log_names[0] / "CAM_F0").glob("*.jpg"))
+    assert Image.open(image).size == SMALL_WORLD["image_size"]
+
+
 def test_a_second_split_keeps_the_worlds_own_maps_without_overwrite(tmp_path):
     pytest.importorskip("geopandas")
     pytest.importorskip("pyogrio")

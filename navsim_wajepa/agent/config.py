@@ -75,6 +75,11 @@ class WAJEPAAgentConfig:
 
     def __post_init__(self) -> None:
         self.cameras = tuple(self.cameras)
+        from ..devkit import CAMERA_FIELD_NAMES
+
+        unknown = [c for c in self.cameras if c not in CAMERA_FIELD_NAMES]
+        if unknown or not self.cameras:
+            raise ValueError(f"cameras: {unknown or 'none given'} not among NAVSIM's cameras {list(CAMERA_FIELD_NAMES)}")
         self.image_size = tuple(int(v) for v in self.image_size)  # type: ignore[assignment]
         self.eval_seeds = tuple(int(s) for s in self.eval_seeds)
         if self.camera_cache not in ("uint8", "jpeg"):

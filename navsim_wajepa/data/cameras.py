@@ -73,6 +73,7 @@ __all__ = [
     "default_jpeg_max_bytes",
     "encode_jpeg_payload",
     "decode_jpeg_payload",
+    "encode_jpeg",
 ]
 
 # Model view order: left, front, right, rear (paper / DESIGN section 3).
@@ -348,11 +349,15 @@ def default_jpeg_max_bytes(height: int, width: int) -> int:
     return int(height) * int(width)
 
 
-def _encode_one(image_hwc: np.ndarray, quality: int) -> bytes:
+def encode_jpeg(image_hwc: np.ndarray, quality: int = 90, subsampling: str = "420") -> bytes:
+    """One HxWx3 uint8 RGB image -> JPEG bytes (chroma ``subsampling`` "420" or "444"): libjpeg-turbo
+    via simplejpeg, else PIL (a NAVSIM environment may lack simplejpeg)."""
+    if subsampling not in ("420", "444"):
+        raise ValueError(f"subsampling must be '420' or '444', got {subsampling!r}")
     if simplejpeg is not None:
-        return simplejpeg.encode_jpeg(image_hwc, quality=quality, colorspace="RGB", colorsubsampling="420")
+        return simplejpeg.encode_jpeg(image_hwc, quality=quality, colorspace="RGB", colorsubsampling=subsampling)
     buffer = io.BytesIO()
-    Image.fromarray(image_hwc).save(buffer, format="JPEG", quality=quality, subsampling="4:2:0")
+    Image.fromarray(image_hwc).save(buffer, format="JPEG", quality=quality, subsampling=f"{subsampling[0]}:{subsampling[1]}:{subsampling[2]}")
     return buffer.getvalue()
 
 
@@ -380,7 +385,7 @@ def encode_jpeg_payload(
     payload = torch.zeros((flat.shape[0], int(max_bytes)), dtype=torch.uint8)
     lengths = torch.zeros(flat.shape[0], dtype=torch.int64)
     for index in range(flat.shape[0]):
-        encoded = _encode_one(np.ascontiguousarray(flat[index].permute(1, 2, 0).numpy()), int(quality))
+        encoded = encode_jpeg(np.ascontiguousarray(flat[index].permute(1, 2, 0).numpy()), int(quality))
         if len(encoded) > max_bytes:
             position = tuple(int(i) for i in np.unravel_index(index, leading_shape)) if leading_shape else ()
             raise ValueError(

@@ -628,6 +628,17 @@ def append_failed_rows(csv_path: Path, failed: Sequence[str]) -> int:
     return len(missing)
 
 
+def _die_with_parent() -> None:
+    """In the child, before exec: on Linux, ask the kernel to send SIGTERM when the parent dies, so
+    that a kill -9 of ``wajepa score`` does not leave NAVSIM running on its own (elsewhere a no-op)."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        pr_set_pdeathsig = 1
+        ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, int(signal.SIGTERM), 0, 0, 0)
+
+
 def run_navsim_main(module: str, overrides: Sequence[str], log_path: Path, echo: bool = True) -> None:
     """``python -m <module> <overrides>`` in this interpreter; output to ``log_path`` (and stdout)."""
     command = [sys.executable, "-m", module, *overrides]
@@ -636,14 +647,20 @@ def run_navsim_main(module: str, overrides: Sequence[str], log_path: Path, echo:
     tail: List[str] = []
     with open(log_path, "w") as log:
         log.write("$ " + " ".join(shlex.quote(c) for c in command) + "\n")
-        process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
+        process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
+                                   preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
         assert process.stdout is not None
-        for line in process.stdout:
-            log.write(line)
-            tail = (tail + [line])[-40:]
-            if echo:
-                sys.stdout.write(line)
-        code = process.wait()
+        try:
+            for line in process.stdout:
+                log.write(line)
+                tail = (tail + [line])[-40:]
+                if echo:
+                    sys.stdout.write(line)
+            code = process.wait()
+        except BaseException:  # Ctrl-C or an error here: NAVSIM goes with us
+            process.terminate()
+            process.wait(timeout=30)
+            raise
     if code != 0:
         raise ScoringError(
             f"NAVSIM's {module} exited with status {code}; full log: {log_path}\n--- last lines ---\n" + "".join(tail)
@@ -752,7 +769,19 @@ def _scene_loader_class() -> Any:
     return loader
 
 
-def _check_metric_cache(path: str) -> None:
+def metric_cache_tokens(path: str) -> set:
+    """The tokens of a NAVSIM metric cache, from its ``metadata/*.csv`` listing (one file path per
+    entry, ``.../<log>/<scenario type>/<token>/metric_cache.pkl``)."""
+    tokens = set()
+    for listing in sorted((Path(path) / "metadata").glob("*.csv")):
+        for line in listing.read_text().splitlines():
+            parts = Path(line.strip().strip('"')).parts
+            if len(parts) >= 2 and parts[-1].endswith(".pkl"):
+                tokens.add(parts[-2])
+    return tokens
+
+
+def _check_metric_cache(path: str, split: Optional[str] = None, split_tokens: Optional[Sequence[str]] = None) -> None:
     metadata = Path(path) / "metadata"
     if not metadata.is_dir() or not any(metadata.glob("*.csv")):
         raise ScoringError(
@@ -760,6 +789,13 @@ def _check_metric_cache(path: str) -> None:
             "`python $NAVSIM_DEVKIT_ROOT/navsim/planning/script/run_metric_caching.py train_test_split=<split> "
             f"metric_cache_path={path}` (same split as scoring)"
         )
+    if split_tokens:
+        cached = metric_cache_tokens(path)
+        if cached and not cached & set(split_tokens):
+            raise ScoringError(
+                f"the metric cache at {path} holds {len(cached)} tokens, none of them among split {split}'s "
+                f"{len(split_tokens)}: it was built for another split. Rebuild it with run_metric_caching.py "
+                f"train_test_split={split} metric_cache_path=<a new folder>")
 
 
 def _file_identity(path: Optional[str]) -> Optional[Dict[str, Any]]:
@@ -959,6 +995,8 @@ def parse_seeds(text: str) -> List[int]:
             raise argparse.ArgumentTypeError(f"--seeds: {part!r} is not a non-negative integer or a range a-b")
         low = int(match.group(1))
         high = int(match.group(2)) if match.group(2) is not None else low
+        if high < low:
+            raise argparse.ArgumentTypeError(f"--seeds: the range {part.strip()!r} is empty (write it low-high, e.g. {high}-{low})")
         seeds.extend(range(low, high + 1))
     if not _distinct_seeds(seeds):
         raise argparse.ArgumentTypeError(f"--seeds must list distinct seeds, got {text!r}")
@@ -1070,7 +1108,8 @@ def _score(args: argparse.Namespace, overrides: List[str]) -> int:
         return 0
 
     if plan.need_scoring or plan.need_scoring_filter_off:
-        _check_metric_cache(metric_cache_path)
+        record = out_dir / SPLIT_TOKENS_FILE
+        _check_metric_cache(metric_cache_path, split, json.loads(record.read_text())["stage_one"] if record.is_file() else None)
     variant = detect_epdms_variant(root) if args.epdms_variant == "auto" else args.epdms_variant
     human_filter = bool(OmegaConf.select(cfg, "scorer.config.human_penalty_filter", default=None))
     module = NAVSIM_MAIN_MODULES[protocol]
@@ -1096,6 +1135,9 @@ def _score(args: argparse.Namespace, overrides: List[str]) -> int:
         submission = seed_dir(out_dir, seed) / SUBMISSION_FILE
         failures_file = out_dir / FAILURES_FILE
         failed = sorted(json.loads(failures_file.read_text())) if failures_file.is_file() else []
+        record = out_dir / SPLIT_TOKENS_FILE
+        if record.is_file():  # written by the trajectory pass: now the cache can be checked against the split
+            _check_metric_cache(metric_cache_path, split, json.loads(record.read_text())["stage_one"])
         navsim_overrides = list(overrides)
         if failed:
             if protocol != "one-stage":

@@ -209,7 +209,14 @@ def clip_datasets(root: str, split: str, cameras: List[str], history_frames: int
                                      window_stride=frame_interval, log_names=log_names)
     logs = sorted(index.windows_per_log)
     if not logs or len(index) == 0:
-        raise ValueError(f"no valid {history_frames}+{future_frames}-frame clips in {root}/navsim_logs/{split}")
+        sensors = Path(root) / "sensor_blobs" / split
+        causes = [f"{count} windows skipped for {reason.replace('_', ' ')}" for reason, count in index.skipped.items() if count]
+        if not sensors.is_dir():
+            causes.insert(0, f"there is no camera folder {sensors}")
+        if not logs:
+            causes.insert(0, f"no log pickles under {Path(root) / 'navsim_logs' / split}")
+        raise ValueError(f"no valid {history_frames}+{future_frames}-frame clips in {root}/navsim_logs/{split}: "
+                         + ("; ".join(causes) or f"every log is shorter than {history_frames + future_frames} frames"))
     num_val = min(len(logs) - 1, max(1, int(round(val_fraction * len(logs))))) if val_fraction > 0 else 0
     val_logs = set(logs[len(logs) - num_val:])
     train_logs = set(logs) - val_logs

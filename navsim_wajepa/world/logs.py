@@ -352,11 +352,11 @@ def camera_entries(rig: Sequence[CameraSpec], log_name: str, token: str) -> Dict
 def _write_sensors(
     root: Path, log_name: str, token: str, images: Dict[str, np.ndarray], points: Optional[np.ndarray], quality: int
 ) -> None:
-    import simplejpeg
+    from navsim_wajepa.data.cameras import encode_jpeg  # simplejpeg when installed, PIL otherwise
 
     for name, img in images.items():
         (root / log_name / name).mkdir(parents=True, exist_ok=True)
-        data = simplejpeg.encode_jpeg(np.ascontiguousarray(img), quality=quality, colorspace="RGB")
+        data = encode_jpeg(np.ascontiguousarray(img), quality, subsampling="444")  # as worlds were always written: byte-identical
         (root / log_name / name / f"{token}.jpg").write_bytes(data)
     if points is not None:
         (root / log_name / "MergedPointCloud").mkdir(parents=True, exist_ok=True)
