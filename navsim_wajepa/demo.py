@@ -56,7 +56,7 @@ class DemoSettings:
 
     @classmethod
     def quick(cls) -> DemoSettings:
-        return cls(train_logs=4, test_logs=2, frames=40, stage1_steps=60, stage2_steps=250, mlp_steps=500)
+        return cls(train_logs=4, test_logs=2, frames=40, stage1_steps=30, stage2_steps=150, mlp_steps=300)
 
     def study_settings(self, seed: int) -> StudySettings:
         return StudySettings(train_logs=self.train_logs, test_logs=self.test_logs, frames=self.frames, world_seed=seed,

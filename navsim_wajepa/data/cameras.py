@@ -444,6 +444,11 @@ def decode_jpeg_payload(
     return images.reshape(leading_shape + tuple(images.shape[1:]))
 
 
+def gpu_jpeg_decoder_available() -> bool:
+    """Whether ``decode_jpeg_payload`` decodes on a CUDA device (torchvision's nvJPEG ``decode_jpeg``)."""
+    return torch.cuda.is_available() and _torchvision_decode_jpeg() is not None
+
+
 def _torchvision_decode_jpeg() -> Any:
     try:
         from torchvision.io import decode_jpeg

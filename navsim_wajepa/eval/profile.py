@@ -1,0 +1,369 @@
+"""``wajepa profile``: what one agent configuration costs, measured, and what that projects to.
+
+For any agent config (default: the paper's ``wa_jepa_agent``; ``key=value`` overrides of
+``WAJEPAAgentConfig``), on the CPU or a GPU, it runs for real:
+
+- one Stage-2 training step (agent ``forward`` + ``compute_loss`` + backward + AdamW step + EMA update);
+- one Stage-1 step (``WAJEPA.stage1_loss`` + backward + AdamW step);
+- one 10-seed sampling pass for one scene (``sample_trajectories``: encoder once, 4 steps, seeds batched).
+
+Per part it reports FLOPs (``torch.utils.flop_counter.FlopCounterMode``: total, per top-level module
+(encoder, target encoder, predictor) and in attention), peak memory (``max_memory_allocated`` on CUDA;
+the process's peak resident set on the CPU, reset per part through ``/proc/self/clear_refs``), wall
+time, and on a GPU the model FLOPs utilisation against the device's dense bf16 peak. From those it
+projects GPU-hours at a given MFU::
+
+    hours = samples x FLOPs per sample / (peak FLOP/s x MFU) / 3600
+
+for one navtrain epoch (Stage 2), one Stage-1 epoch over ``--stage1-clips`` clips, and 10-seed scoring
+of navtest; and the batch size that fits a given memory, from where the memory of the batch-1 step
+goes (weights, gradients, optimiser state, EMA target: fixed; the rest: activations, per sample).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Optional, Sequence
+
+import torch
+
+# Dense (no sparsity) bf16 tensor-core peaks in TFLOP/s, from the vendors' data sheets.
+BF16_PEAK_TFLOPS: Dict[str, float] = {
+    "H200": 989.0, "H100 SXM": 989.0, "H100 PCIe": 756.0, "H100 NVL": 835.0, "H800": 989.0, "H20": 148.0,
+    "A100": 312.0, "A800": 312.0, "L40S": 362.0, "L40": 181.0, "A10G": 70.0, "RTX 4090": 165.0,
+}
+NAVTRAIN_SAMPLES = 103_288  # navtrain scenes: one Stage-2 epoch
+NAVTEST_SCENES = 12_146  # navtest scenes: one 10-seed scoring pass
+TINY = dict(encoder_arch="vit_tiny", image_size=(32, 64), predictor_width=64, predictor_depth=2, predictor_heads=4)
+
+
+@dataclass
+class PartCost:
+    """What one measured part cost."""
+
+    name: str
+    batch: int
+    flops: float
+    flops_by_module: Dict[str, float]
+    attention_flops: float
+    seconds: float
+    peak_memory_bytes: int
+    memory_kind: str  # "cuda max_memory_allocated" | "cpu peak resident set"
+    mfu: Optional[float] = None
+    memory_breakdown: Dict[str, int] = field(default_factory=dict)
+
+
+def device_peak_tflops(device: torch.device, override: Optional[float] = None) -> Optional[float]:
+    """The bf16 peak of a CUDA device from ``BF16_PEAK_TFLOPS`` (longest matching name), or ``override``."""
+    if override:
+        return float(override)
+    if device.type != "cuda":
+        return None
+    name = torch.cuda.get_device_name(device)
+    matches = [key for key in BF16_PEAK_TFLOPS if all(part.lower() in name.lower() for part in key.split())]
+    return BF16_PEAK_TFLOPS[max(matches, key=len)] if matches else None
+
+
+def _reset_peak(device: torch.device) -> int:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+        torch.cuda.reset_peak_memory_stats(device)
+        return int(torch.cuda.memory_allocated(device))
+    try:  # Linux: writing 5 resets the VmHWM high-water mark of this process
+        Path("/proc/self/clear_refs").write_text("5")
+    except OSError:
+        pass
+    return _resident_peak()
+
+
+def _resident_peak() -> int:
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    import resource
+
+    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
+
+
+def _peak(device: torch.device) -> int:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+        return int(torch.cuda.max_memory_allocated(device))
+    return _resident_peak()
+
+
+def _register_cpu_attention_flops() -> None:
+    """torch counts the CUDA SDPA kernels but not the CPU one, which would leave attention out of
+    every CPU figure: count it with torch's own SDPA formulas."""
+    from torch.utils import flop_counter
+
+    aten = torch.ops.aten
+    forward = getattr(aten, "_scaled_dot_product_flash_attention_for_cpu", None)
+    backward = getattr(aten, "_scaled_dot_product_flash_attention_for_cpu_backward", None)
+    if forward is not None and forward not in flop_counter.flop_registry:
+        @flop_counter.register_flop_formula(forward)
+        def _cpu_sdpa(query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs):
+            return flop_counter.sdpa_flop_count(query_shape, key_shape, value_shape)
+    if backward is not None and backward not in flop_counter.flop_registry:
+        @flop_counter.register_flop_formula(backward)
+        def _cpu_sdpa_backward(grad_out_shape, query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs):
+            return flop_counter.sdpa_backward_flop_count(grad_out_shape, query_shape, key_shape, value_shape)
+
+
+def count_flops(fn: Callable[[], Any]) -> Dict[str, Any]:
+    """FLOPs of one call of ``fn``: total, per top-level module called (the online encoder, the EMA
+    target encoder and the predictor are called one by one, so they are the roots, named by class), and
+    in attention (every SDPA kernel, forward and backward)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    _register_cpu_attention_flops()
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    counts = counter.get_flop_counts()
+    by_module = {name: float(sum(ops.values())) for name, ops in counts.items() if name != "Global" and "." not in name}
+    attention = sum(float(v) for op, v in counts.get("Global", {}).items() if "attention" in str(op))
+    return {"total": float(counter.get_total_flops()), "by_module": by_module, "attention": attention}
+
+
+def _timed(fn: Callable[[], Any], device: torch.device) -> float:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    start = time.perf_counter()
+    fn()
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    return time.perf_counter() - start
+
+
+def _inputs(cfg, batch: int, device: torch.device, generator: torch.Generator) -> Dict[str, torch.Tensor]:
+    h, w = cfg.image_size
+
+    def frames(n):
+        return torch.randint(0, 256, (batch, len(cfg.cameras), n, 3, h, w), dtype=torch.uint8, generator=generator)
+
+    features = {"cameras": frames(cfg.history_frames), "ego_state": torch.randn(batch, 8, generator=generator),
+                "history_actions": torch.randn(batch, cfg.history_frames, 3, generator=generator)}
+    targets = {"future_cameras": frames(cfg.future_frames), "trajectory": torch.randn(batch, 8, 3, generator=generator)}
+    return {k: v.to(device) for k, v in {**features, **targets}.items()}
+
+
+def _measure(name: str, batch: int, step: Callable[[], Any], device: torch.device, peak_tflops: Optional[float],
+             warmup: bool, baseline: int) -> PartCost:
+    """``baseline``: on the CPU, the resident set before any model existed (the Python and torch
+    runtime), subtracted from the part's peak."""
+    flops = count_flops(step)  # also the warm-up of kernels and allocator
+    if warmup:
+        step()
+    _reset_peak(device)
+    seconds = _timed(step, device)
+    # On the CPU the resident set is the process's: meaningful for the first profile of a process (what
+    # `wajepa profile` runs); later ones in the same process reuse memory the allocator kept.
+    peak = max(0, _peak(device) - (baseline if device.type != "cuda" else 0))
+    mfu = flops["total"] / seconds / (peak_tflops * 1e12) if peak_tflops else None
+    kind = "cuda max_memory_allocated" if device.type == "cuda" else "cpu peak resident set over the runtime's"
+    return PartCost(name, batch, flops["total"], flops["by_module"], flops["attention"], seconds, peak, kind, mfu)
+
+
+def _bytes(params: Sequence[torch.nn.Parameter]) -> int:
+    return int(sum(p.numel() * p.element_size() for p in params))
+
+
+def profile_config(overrides: Dict[str, Any], batch: int = 1, seeds: int = 10, device: str = "cpu",
+                   peak_tflops: Optional[float] = None, warmup: bool = True) -> Dict[str, Any]:
+    """Measure the three parts for one agent config; returns a JSON-able dict."""
+    from dataclasses import replace
+
+    from ..agent.agent import WAJEPAAgent
+    from ..agent.config import WAJEPAAgentConfig
+    from ..devkit import TrajectorySampling
+    from ..model.wajepa import WAJEPA
+
+    dev = torch.device(device)
+    baseline = _reset_peak(dev)
+    cfg = WAJEPAAgentConfig(**overrides)
+    peak = device_peak_tflops(dev, peak_tflops)
+    g = torch.Generator().manual_seed(0)
+    data = _inputs(cfg, batch, dev, g)
+    agent = WAJEPAAgent(TrajectorySampling(time_horizon=4, interval_length=0.5), cfg).to(dev)
+    optimizer = agent.get_optimizers()["optimizer"]
+    groups: Dict[str, int] = {}
+    for group in optimizer.param_groups:  # decay and no-decay halves of the paper's three learning-rate groups
+        name = group["name"].replace("_no_decay", "")
+        groups[name] = groups.get(name, 0) + int(sum(p.numel() for p in group["params"]))
+    target = agent.model.target_encoder
+
+    def autocast():  # what Lightning's precision=bf16-mixed does on a GPU
+        if dev.type != "cuda" or cfg.autocast_dtype is None:
+            return contextlib.nullcontext()
+        return torch.autocast("cuda", dtype=getattr(torch, cfg.autocast_dtype))
+
+    def stage2_step():
+        agent.train()
+        optimizer.zero_grad(set_to_none=True)
+        with autocast():
+            loss = agent.compute_loss(data, data, agent.forward(data))
+        loss.backward()
+        optimizer.step()
+        if target is not None:
+            agent.model.update_target_encoder(cfg.ema_momentum)
+
+    stage2 = _measure("stage2_train_step", batch, stage2_step, dev, peak, warmup, baseline)
+    trainable = [p for p in agent.parameters() if p.requires_grad]
+    fixed = {"parameters": _bytes(trainable), "gradients": _bytes(trainable),
+             "adamw_state": 2 * _bytes(trainable), "ema_target_encoder": _bytes(list(target.parameters())) if target else 0}
+    stage2.memory_breakdown = {**fixed, "activations_and_workspace": max(0, stage2.peak_memory_bytes - sum(fixed.values()))}
+
+    stage1_model = WAJEPA(replace(cfg.model_config(), stage=1), build_target_encoder=True).to(dev)
+    stage1_opt = torch.optim.AdamW([p for p in stage1_model.parameters() if p.requires_grad], lr=1e-4)
+    history, future = data["cameras"], data["future_cameras"]
+
+    def stage1_step():
+        stage1_opt.zero_grad(set_to_none=True)
+        with autocast():
+            loss, _ = stage1_model.stage1_loss(history, future, generator=torch.Generator(device=dev).manual_seed(0))
+        loss.backward()
+        stage1_opt.step()
+
+    stage1 = _measure("stage1_train_step", batch, stage1_step, dev, peak, warmup, baseline)
+    del stage1_model, stage1_opt
+    agent.eval()
+    # Inference needs no parameter gradients; without them FlopCounterMode's module tracker does not trip
+    # over the views that no_grad makes of parameters (requires_grad but no grad_fn).
+    agent.requires_grad_(False)
+    one_scene = {k: v[:1] for k, v in data.items()}
+
+    def sampling_pass():
+        agent.sample_trajectories(one_scene, list(range(seeds)))
+
+    sampling = _measure(f"sampling_{seeds}_seeds_one_scene", 1, sampling_pass, dev, peak, warmup, baseline)
+    return {
+        "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in overrides.items()},
+        "device": torch.cuda.get_device_name(dev) if dev.type == "cuda" else f"cpu ({os.cpu_count()} cores, "
+                                                                                 f"{torch.get_num_threads()} threads)",
+        "peak_bf16_tflops": peak,
+        "activation_checkpointing": cfg.activation_checkpointing,
+        "parameters": {"optimiser_groups": groups, "ema_target_encoder": int(sum(p.numel() for p in target.parameters())) if target else 0,
+                       "total": int(sum(p.numel() for p in agent.parameters()))},
+        "parts": [asdict(p) for p in (stage2, stage1, sampling)],
+    }
+
+
+def projections(result: Dict[str, Any], mfu: float, peak_tflops: float, stage1_clips: int, memory_gb: float) -> Dict[str, Any]:
+    """GPU-hours at ``mfu`` of ``peak_tflops``, and the largest batch that fits ``memory_gb``."""
+    parts = {p["name"]: p for p in result["parts"]}
+    rate = peak_tflops * 1e12 * mfu
+    stage2, stage1 = parts["stage2_train_step"], parts["stage1_train_step"]
+    sampling = next(p for name, p in parts.items() if name.startswith("sampling_"))
+    per_sample2, per_sample1 = stage2["flops"] / stage2["batch"], stage1["flops"] / stage1["batch"]
+    breakdown = stage2["memory_breakdown"]
+    fixed = sum(v for k, v in breakdown.items() if k != "activations_and_workspace")
+    per_sample_memory = breakdown["activations_and_workspace"] / stage2["batch"]
+    fits = int((memory_gb * 2**30 - fixed) // per_sample_memory) if per_sample_memory > 0 else None
+    return {
+        "formula": "hours = samples x FLOPs per sample / (peak FLOP/s x MFU) / 3600",
+        "mfu": mfu, "peak_bf16_tflops": peak_tflops,
+        "stage2_navtrain_epoch_gpu_hours": NAVTRAIN_SAMPLES * per_sample2 / rate / 3600,
+        "stage1_epoch_gpu_hours": stage1_clips * per_sample1 / rate / 3600, "stage1_clips": stage1_clips,
+        "navtest_10_seed_scoring_gpu_hours": NAVTEST_SCENES * sampling["flops"] / rate / 3600,
+        "memory_gb": memory_gb, "stage2_batch_that_fits": fits,
+    }
+
+
+def _parse_overrides(items: Sequence[str]) -> Dict[str, Any]:
+    import yaml
+
+    out: Dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"agent override {item!r} is not key=value (a WAJEPAAgentConfig field)")
+        out[key.removeprefix("agent.config.") if hasattr(key, "removeprefix") else key.replace("agent.config.", "", 1)] = yaml.safe_load(value)
+    for key in ("image_size", "cameras", "eval_seeds"):
+        if key in out and isinstance(out[key], list):
+            out[key] = tuple(out[key])
+    return out
+
+
+def _human(value: float, unit: str) -> str:
+    for scale, prefix in ((1e15, "P"), (1e12, "T"), (1e9, "G"), (1e6, "M")):
+        if abs(value) >= scale:
+            return f"{value / scale:.2f} {prefix}{unit}"
+    return f"{value:.0f} {unit}"
+
+
+def format_report(result: Dict[str, Any], projected: Dict[str, Any]) -> str:
+    lines = [f"## wajepa profile: {result['device']}", "",
+             f"activation checkpointing: {result['activation_checkpointing']}; parameters: "
+             + ", ".join(f"{k} {v / 1e6:.1f}M" for k, v in result["parameters"]["optimiser_groups"].items())
+             + f"; EMA target encoder {result['parameters']['ema_target_encoder'] / 1e6:.1f}M; total "
+             f"{result['parameters']['total'] / 1e6:.1f}M", "",
+             "| part | batch | FLOPs | per sample | by module (MultiViewEncoder: online encoder; VJEPA2Encoder alone: "
+             "EMA target) | in attention | time [s] | peak memory | MFU |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for p in result["parts"]:
+        modules = ", ".join(f"{k} {_human(v, 'FLOP')}" for k, v in sorted(p["flops_by_module"].items(), key=lambda kv: -kv[1]))
+        mfu = f"{100 * p['mfu']:.1f}%" if p["mfu"] is not None else "–"
+        lines.append(f"| {p['name']} | {p['batch']} | {_human(p['flops'], 'FLOP')} | {_human(p['flops'] / p['batch'], 'FLOP')} | "
+                     f"{modules} | {_human(p['attention_flops'], 'FLOP')} | {p['seconds']:.2f} | "
+                     f"{p['peak_memory_bytes'] / 2**30:.2f} GiB ({p['memory_kind']}) | {mfu} |")
+    breakdown = result["parts"][0]["memory_breakdown"]
+    lines += ["", "Stage-2 step memory: " + ", ".join(f"{k} {v / 2**30:.2f} GiB" for k, v in breakdown.items()), "",
+              f"Projections ({projected['formula']}; MFU {100 * projected['mfu']:.0f}% of {projected['peak_bf16_tflops']:.0f} "
+              "TFLOP/s bf16):",
+              f"- Stage 2, one navtrain epoch ({NAVTRAIN_SAMPLES} samples): {projected['stage2_navtrain_epoch_gpu_hours']:.1f} GPU-hours",
+              f"- Stage 1, one epoch of {projected['stage1_clips']} clips: {projected['stage1_epoch_gpu_hours']:.1f} GPU-hours",
+              f"- 10-seed scoring of navtest ({NAVTEST_SCENES} scenes, model only): "
+              f"{projected['navtest_10_seed_scoring_gpu_hours']:.2f} GPU-hours",
+              f"- Stage-2 batch that fits {projected['memory_gb']:.0f} GB: {projected['stage2_batch_that_fits']} "
+              "(fixed memory plus the batch-1 activations times the batch; CPU resident sets include the runtime)"]
+    return "\n".join(lines) + "\n"
+
+
+def profile_cli(argv: Optional[List[str]] = None) -> int:
+    parser = argparse.ArgumentParser(prog="wajepa profile", description=__doc__.split("\n\n")[0])
+    parser.add_argument("overrides", nargs="*", help="WAJEPAAgentConfig fields as key=value (default: the paper's config)")
+    parser.add_argument("--tiny", action="store_true", help="the CPU-sized config (seconds), before the overrides")
+    parser.add_argument("--batch", type=int, default=1)
+    parser.add_argument("--seeds", type=int, default=10)
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--peak-tflops", type=float, default=None, help="override the device's bf16 peak (TFLOP/s)")
+    parser.add_argument("--mfu", type=float, default=0.4, help="MFU assumed by the projections (default 0.4)")
+    parser.add_argument("--projection-peak-tflops", type=float, default=989.0,
+                        help="peak of the GPU the projections are for (default 989: H100/H200 bf16)")
+    parser.add_argument("--stage1-clips", type=int, default=NAVTRAIN_SAMPLES, help="clips in one Stage-1 epoch")
+    parser.add_argument("--memory-gb", type=float, default=80.0, help="memory the batch-size estimate is for")
+    parser.add_argument("--json", type=Path, default=None, help="also write the results here")
+    args = parser.parse_args(argv)
+    if args.batch < 1 or args.seeds < 1:
+        parser.error("--batch and --seeds must be positive")
+    try:
+        overrides = {**(TINY if args.tiny else {}), **_parse_overrides(args.overrides)}
+        if torch.device(args.device).type == "cpu":
+            overrides.setdefault("autocast_dtype", None)  # bf16 autocast is a CUDA setting of the agent
+        result = profile_config(overrides, args.batch, args.seeds, args.device, args.peak_tflops)
+    except (ValueError, TypeError) as error:
+        print(f"wajepa profile: error: {error}", file=sys.stderr)
+        return 2
+    peak = result["peak_bf16_tflops"] or args.projection_peak_tflops
+    projected = projections(result, args.mfu, peak, args.stage1_clips, args.memory_gb)
+    result["projections"] = projected
+    print(format_report(result, projected))
+    if args.json is not None:
+        from ..fileio import atomic_write_text
+
+        atomic_write_text(args.json, json.dumps(result, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(profile_cli())

@@ -1,0 +1,58 @@
+"""``wajepa profile`` and ``scripts/gpu_check.sh`` on the CPU-sized config: FLOPs are counted (attention
+included on the CPU), memory and time are measured, and the projections follow their formula."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from navsim_wajepa.eval.profile import NAVTRAIN_SAMPLES, count_flops, profile_cli, projections
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_flops_are_counted_for_linear_layers_and_for_cpu_attention():
+    linear = torch.nn.Linear(4, 8, bias=False)
+    x = torch.randn(2, 4)
+    assert count_flops(lambda: linear(x))["total"] == 2 * 2 * 4 * 8
+    q = k = v = torch.randn(1, 2, 16, 8)
+    counted = count_flops(lambda: torch.nn.functional.scaled_dot_product_attention(q, k, v))
+    assert counted["attention"] == counted["total"] == 4 * 1 * 2 * 16 * 16 * 8  # QK^T and AV, 2 FLOPs per MAC
+
+
+def test_profile_tiny_measures_the_three_parts_and_projects_gpu_hours(tmp_path, capsys):
+    out = tmp_path / "profile.json"
+    assert profile_cli(["--tiny", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "stage2_train_step" in printed and "GPU-hours" in printed and "batch that fits" in printed
+    result = json.loads(out.read_text())
+    parts = {p["name"]: p for p in result["parts"]}
+    assert set(parts) == {"stage2_train_step", "stage1_train_step", "sampling_10_seeds_one_scene"}
+    for part in parts.values():
+        assert part["flops"] > 0 and part["attention_flops"] > 0 and part["seconds"] > 0 and part["mfu"] is None
+        assert "JointPredictor" in part["flops_by_module"]
+    stage2 = parts["stage2_train_step"]
+    assert {"MultiViewEncoder", "VJEPA2Encoder"} <= set(stage2["flops_by_module"])  # online and EMA target encoders
+    assert set(result["parameters"]["optimiser_groups"]) == {"encoder", "scene_projector", "predictor"}
+    projected = result["projections"]
+    expected = NAVTRAIN_SAMPLES * stage2["flops"] / (989e12 * 0.4) / 3600
+    assert projected["stage2_navtrain_epoch_gpu_hours"] == pytest.approx(expected)
+    doubled = projections(result, mfu=0.2, peak_tflops=989.0, stage1_clips=1000, memory_gb=80)
+    assert doubled["stage2_navtrain_epoch_gpu_hours"] == pytest.approx(2 * expected)
+
+
+def test_gpu_check_script_runs_on_the_cpu_with_the_tiny_config(tmp_path):
+    out = tmp_path / "gpu_check"
+    proc = subprocess.run(["bash", str(ROOT / "scripts" / "gpu_check.sh"), str(out), "--tiny"], capture_output=True,
+                          text=True, timeout=600, env={**os.environ, "OMP_NUM_THREADS": "1", "PYTHON": sys.executable})
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    report = json.loads((out / "gpu_check.json").read_text())
+    assert set(report["profile"]) == {"1", "2", "4"} and report["seeds"]["seeds"] == 10
+    assert report["jpeg"]["within_jpeg_tolerance"] is True
+    assert "SDPA under bf16" in (out / "gpu_check.md").read_text()
