@@ -223,19 +223,19 @@ def profile_config(overrides: Dict[str, Any], batch: int = 1, seeds: int = 10, d
              "adamw_state": 2 * _bytes(trainable), "ema_target_encoder": _bytes(list(target.parameters())) if target else 0}
     stage2.memory_breakdown = {**fixed, "activations_and_workspace": max(0, stage2.peak_memory_bytes - sum(fixed.values()))}
 
-    stage1_model = WAJEPA(replace(cfg.model_config(), stage=1), build_target_encoder=True).to(dev)
-    stage1_opt = torch.optim.AdamW([p for p in stage1_model.parameters() if p.requires_grad], lr=1e-4)
-    history, future = data["cameras"], data["future_cameras"]
+    stage1_parts = {"model": WAJEPA(replace(cfg.model_config(), stage=1), build_target_encoder=True).to(dev)}
+    stage1_parts["optimizer"] = torch.optim.AdamW([p for p in stage1_parts["model"].parameters() if p.requires_grad], lr=1e-4)
 
     def stage1_step():
-        stage1_opt.zero_grad(set_to_none=True)
+        stage1_parts["optimizer"].zero_grad(set_to_none=True)
         with autocast():
-            loss, _ = stage1_model.stage1_loss(history, future, generator=torch.Generator(device=dev).manual_seed(0))
+            loss, _ = stage1_parts["model"].stage1_loss(data["cameras"], data["future_cameras"],
+                                                        generator=torch.Generator(device=dev).manual_seed(0))
         loss.backward()
-        stage1_opt.step()
+        stage1_parts["optimizer"].step()
 
     stage1 = _measure("stage1_train_step", batch, stage1_step, dev, peak, warmup, baseline)
-    del stage1_model, stage1_opt
+    stage1_parts.clear()  # free the Stage-1 model before the sampling pass is measured
     agent.eval()
     # Inference needs no parameter gradients; without them FlopCounterMode's module tracker does not trip
     # over the views that no_grad makes of parameters (requires_grad but no grad_fn).
