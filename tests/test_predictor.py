@@ -265,3 +265,24 @@ def test_ego_state_and_history_also_modulate_the_action_stream_by_default(condit
 def test_unknown_action_conditioning_is_a_clear_error():
     with pytest.raises(ValueError, match="action_conditioning"):
         tiny(action_conditioning="adaln")
+
+
+@pytest.mark.parametrize("causal", [False, True])
+def test_activation_checkpointing_of_the_predictor_gives_the_same_gradients(causal):
+    plain = randomized(tiny(causal_context=causal))
+    recomputed = JointPredictor(tiny(causal_context=causal, activation_checkpointing=True))
+    recomputed.load_state_dict(plain.state_dict())
+    x = inputs(plain.cfg)
+    plain.train(), recomputed.train()
+    calls = {"plain": [], "recomputed": []}
+    for key, model in (("plain", plain), ("recomputed", recomputed)):
+        for module in model.blocks[0].modules():
+            module.register_forward_hook(lambda *args, key=key: calls[key].append(1))
+    expected = _grads(plain, plain(**x).action.square().mean())
+    got = _grads(recomputed, recomputed(**x).action.square().mean())
+    assert len(calls["recomputed"]) > len(calls["plain"])  # the block's layers ran again during backward
+    for name, grad in expected.items():
+        if grad is None:
+            assert got[name] is None, name
+        else:
+            torch.testing.assert_close(got[name], grad, rtol=1e-5, atol=1e-6, msg=name)

@@ -50,6 +50,7 @@ import torch
 import torch.nn.functional as F
 from einops import rearrange
 from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
 
 # ----------------------------------------------------------------------------- config
 
@@ -85,6 +86,7 @@ class PredictorConfig:
     # embedding) or "tokens" (the tokens alone; see the README's choices for why the default adds both).
     action_conditioning: str = "tokens+modulation"
     time_frequency_dim: int = 256  # DiT TimestepEmbedder
+    activation_checkpointing: bool = False  # recompute each block in backward (training only): memory for time
     time_scale: float = 1000.0  # t in [0, 1] is embedded as t * 1000 (DiT / SD3 timestep range)
 
     def __post_init__(self) -> None:
@@ -608,14 +610,20 @@ class JointPredictor(nn.Module):
         if cfg.action_stream and cfg.action_conditioning == "tokens+modulation":
             c_act = c + self.action_condition_embed(torch.cat([history_actions.flatten(1), ego_state], dim=1).to(c.dtype))
 
+        recompute = cfg.activation_checkpointing and self.training and torch.is_grad_enabled()
+
+        def run(block, *args, **kwargs):
+            return checkpoint(block, *args, use_reentrant=False, **kwargs) if recompute else block(*args, **kwargs)
+
         if cache is not None:
             for i, block in enumerate(self.blocks):
-                _, x_fut, x_act, _ = block(c, x_fut, x_act, cache.keys[i], cache.values[i], cache.seeds_per_scene, c_act=c_act)
+                _, x_fut, x_act, _ = run(block, c, x_fut, x_act, cache.keys[i], cache.values[i], cache.seeds_per_scene,
+                                         c_act=c_act)
         else:  # full joint attention: the context stream runs with the others, layer by layer
             x_ctx: Optional[Tensor] = self.embed_context(context)
             keys, values = [], []
             for block in self.blocks:
-                x_ctx, x_fut, x_act, (k, v) = block(c, x_fut, x_act, x_ctx=x_ctx, c_act=c_act)
+                x_ctx, x_fut, x_act, (k, v) = run(block, c, x_fut, x_act, x_ctx=x_ctx, c_act=c_act)
                 keys.append(k)
                 values.append(v)
             cache = ContextCache(keys, values, reusable=False)

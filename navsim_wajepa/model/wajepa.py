@@ -171,8 +171,8 @@ def ema_update(target: nn.Module, online: nn.Module, momentum: float) -> None:
     with torch.no_grad():
         t_params = list(target.parameters())
         o_params = [p.detach().to(t.dtype) for p, t in zip(online.parameters(), t_params)]
-        torch._foreach_mul_(t_params, momentum)
-        torch._foreach_add_(t_params, o_params, alpha=1.0 - momentum)
+        # one fused multi-tensor kernel: theta_bar + (1 - mu)(theta - theta_bar)
+        torch._foreach_lerp_(t_params, o_params, 1.0 - momentum)
 
 
 def ema_momentum(step: int, total_steps: int, start: float, end: float) -> float:
@@ -252,6 +252,7 @@ class WAJEPA(nn.Module):
             history_dim=cfg.action_dim,
             ego_state_dim=cfg.ego_state_dim,
             action_conditioning=cfg.action_conditioning,
+            activation_checkpointing=cfg.activation_checkpointing,
             # Regression and "no future objective" never feed noisy latents Z_t; building the
             # input projection anyway would leave parameters unused (DDP refuses those).
             noisy_future_input=cfg.future_objective == "flow",
