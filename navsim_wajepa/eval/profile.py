@@ -287,7 +287,7 @@ def _parse_overrides(items: Sequence[str]) -> Dict[str, Any]:
         key, sep, value = item.partition("=")
         if not sep:
             raise ValueError(f"agent override {item!r} is not key=value (a WAJEPAAgentConfig field)")
-        out[key.removeprefix("agent.config.") if hasattr(key, "removeprefix") else key.replace("agent.config.", "", 1)] = yaml.safe_load(value)
+        out[key.removeprefix("agent.config.")] = yaml.safe_load(value)
     for key in ("image_size", "cameras", "eval_seeds"):
         if key in out and isinstance(out[key], list):
             out[key] = tuple(out[key])

@@ -1,0 +1,256 @@
+"""Zero-shot HUGSIM closed loop: HUGSIM's ``(obs, info)`` -> a NAVSIM ``AgentInput`` -> WA-JEPA -> a plan.
+
+``HugsimPlanner.step(obs, info)`` is the transport-free core:
+
+- cameras: HUGSIM's ``CAM_FRONT_LEFT, CAM_FRONT, CAM_FRONT_RIGHT, CAM_BACK`` (450 x 800 RGB) become
+  NAVSIM's ``cam_l0, cam_f0, cam_r0, cam_b0`` and go through the agent's own feature builder, which crops
+  and resizes them as it does NAVSIM's 1920 x 1080 images (both are 16:9). On Waymo and KITTI-360
+  scenarios HUGSIM renders the ``BACK`` cameras black;
+- history: HUGSIM asks for a plan every 0.25 s (4 Hz); WA-JEPA's 4 history frames are 0.5 s apart (2 Hz),
+  so the planner keeps every step and uses steps k, k-2, k-4, k-6, repeating the first step at the start
+  of an episode;
+- ego poses: from ``info['ego_box']`` (x forward, y left, yaw counter-clockwise: NAVSIM's convention),
+  each relative to the current pose. The origin is HUGSIM's front camera, not NAVSIM's rear axle; like
+  the other NAVSIM clients we do not correct for the offset;
+- ego status: velocity ``[ego_velo, 0]``, acceleration ``[accelerate, 0]``;
+- command: HUGSIM's ground-truth ``info['command']`` (0 right, 1 left, 2 forward) mapped to NAVSIM's
+  one-hot ``[left, straight, right, unknown]`` (the paper's protocol), or ``command="straight"``, the fixed
+  straight command of the LTF and DrivoR clients;
+- plan: the 8 poses at 0.5 s become a float ``(8, 2)`` array in HUGSIM's ``(right, forward)`` frame.
+
+``serve`` speaks HUGSIM's named-pipe protocol (``closed_loop.py`` at ead17f2): per step, one pickle
+``(obs, info)`` read from ``obs_pipe`` to EOF, one pickled plan written to ``plan_pipe``; the string
+``'Done'`` ends the episode. An internal error is answered with ``None`` (HUGSIM then ends the episode)
+and its traceback is written to ``wajepa_client_errors.log`` in the episode folder, so the simulator is
+never left waiting.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import pickle
+import sys
+import traceback
+from collections import deque
+from pathlib import Path
+from typing import Any, Deque, Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+import torch
+
+HUGSIM_TO_NAVSIM_CAMERAS: Dict[str, str] = {
+    "CAM_FRONT_LEFT": "cam_l0", "CAM_FRONT": "cam_f0", "CAM_FRONT_RIGHT": "cam_r0", "CAM_BACK": "cam_b0",
+}
+# HUGSIM's command (0 right, 1 left, 2 forward) -> index of NAVSIM's one-hot [left, straight, right, unknown]
+HUGSIM_COMMAND_TO_NAVSIM = {0: 2, 1: 0, 2: 1}
+STRAIGHT = 1
+STEPS_PER_HISTORY_FRAME = 2  # 0.5 s history spacing / 0.25 s HUGSIM step
+COMMANDS = ("ground_truth", "straight")
+
+
+class HugsimInputError(ValueError):
+    """An observation or info that does not have HUGSIM's keys, shapes or dtypes."""
+
+
+def navsim_command(hugsim_command: Any, mode: str = "ground_truth") -> np.ndarray:
+    """NAVSIM's driving-command one-hot for HUGSIM's ``info['command']``."""
+    if mode not in COMMANDS:
+        raise ValueError(f"command mode must be one of {COMMANDS}, got {mode!r}")
+    one_hot = np.zeros(4, dtype=np.float32)
+    if mode == "straight":
+        one_hot[STRAIGHT] = 1.0
+        return one_hot
+    if int(hugsim_command) not in HUGSIM_COMMAND_TO_NAVSIM:
+        raise HugsimInputError(f"info['command'] must be 0 (right), 1 (left) or 2 (forward), got {hugsim_command!r}")
+    one_hot[HUGSIM_COMMAND_TO_NAVSIM[int(hugsim_command)]] = 1.0
+    return one_hot
+
+
+def to_hugsim_plan(poses: np.ndarray) -> np.ndarray:
+    """NAVSIM poses ``[K, 3]`` (x forward, y left, heading) -> HUGSIM's ``[K, 2]`` (right, forward)."""
+    poses = np.asarray(poses, dtype=np.float64)
+    return np.stack([-poses[:, 1], poses[:, 0]], axis=1)
+
+
+def relative_pose(current: np.ndarray, other: np.ndarray) -> np.ndarray:
+    """``other`` (x, y, yaw) in the frame of ``current``."""
+    dx, dy = other[0] - current[0], other[1] - current[1]
+    cos, sin = np.cos(current[2]), np.sin(current[2])
+    yaw = (other[2] - current[2] + np.pi) % (2 * np.pi) - np.pi
+    return np.array([cos * dx + sin * dy, -sin * dx + cos * dy, yaw], dtype=np.float64)
+
+
+def _camera_image(obs: Dict[str, Any], name: str) -> np.ndarray:
+    rgb = obs.get("rgb")
+    if not isinstance(rgb, dict) or name not in rgb:
+        have = sorted(rgb) if isinstance(rgb, dict) else type(rgb).__name__
+        raise HugsimInputError(f"obs['rgb'] has no camera {name!r} (has {have})")
+    image = np.asarray(rgb[name])
+    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+        raise HugsimInputError(f"obs['rgb'][{name!r}] must be uint8 (H, W, 3), got {image.dtype} {image.shape}")
+    return image
+
+
+class HugsimPlanner:
+    """WA-JEPA planning for one HUGSIM episode at a time (``reset`` between episodes)."""
+
+    def __init__(self, agent, command: str = "ground_truth", seed: int = 0):
+        if command not in COMMANDS:
+            raise ValueError(f"command must be one of {COMMANDS}, got {command!r}")
+        self.agent, self.command, self.seed = agent, command, int(seed)
+        self.history_frames = int(agent.config.history_frames)
+        missing = [c for c in agent.config.cameras if c not in HUGSIM_TO_NAVSIM_CAMERAS.values()]
+        if missing:
+            raise ValueError(f"the agent uses cameras {missing}, which HUGSIM's rig does not map to")
+        self._steps: Deque[Tuple[Dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray]] = deque(
+            maxlen=STEPS_PER_HISTORY_FRAME * (self.history_frames - 1) + 1)
+        self.step_count = 0
+
+    def reset(self) -> None:
+        self._steps.clear()
+        self.step_count = 0
+
+    def _record(self, obs: Dict[str, Any], info: Dict[str, Any]) -> None:
+        for key in ("ego_box", "ego_velo", "accelerate", "command"):
+            if key not in info:
+                raise HugsimInputError(f"info has no {key!r} (HUGSIM's info keys: ego_box, ego_velo, accelerate, command, ...)")
+        box = np.asarray(info["ego_box"], dtype=np.float64).reshape(-1)
+        if box.shape != (7,) or not np.isfinite(box).all():
+            raise HugsimInputError(f"info['ego_box'] must be 7 finite numbers [x, y, z, w, l, h, yaw], got {info['ego_box']!r}")
+        speed, accel = float(info["ego_velo"]), float(info["accelerate"])
+        if not (np.isfinite(speed) and np.isfinite(accel)):
+            raise HugsimInputError(f"info['ego_velo'] and info['accelerate'] must be finite, got {speed}, {accel}")
+        images = {HUGSIM_TO_NAVSIM_CAMERAS[h]: _camera_image(obs, h) for h in HUGSIM_TO_NAVSIM_CAMERAS
+                  if HUGSIM_TO_NAVSIM_CAMERAS[h] in self.agent.config.cameras}
+        pose = np.array([box[0], box[1], box[6]])
+        self._steps.append((images, pose, np.array([speed, 0.0], dtype=np.float32),
+                            np.array([accel, 0.0], dtype=np.float32)))
+
+    def history_indices(self) -> List[int]:
+        """Indices into the kept steps of the history frames, oldest first (the first step repeated)."""
+        last = len(self._steps) - 1
+        return [max(0, last - STEPS_PER_HISTORY_FRAME * k) for k in range(self.history_frames - 1, -1, -1)]
+
+    def agent_input(self, command: np.ndarray):
+        """The NAVSIM ``AgentInput`` of the kept history (poses relative to the current one)."""
+        from ..devkit import AgentInput, Camera, Cameras, EgoStatus, Lidar
+
+        steps = [self._steps[i] for i in self.history_indices()]
+        current = steps[-1][1]
+        statuses, cameras, lidars = [], [], []
+        for images, pose, velocity, acceleration in steps:
+            statuses.append(EgoStatus(ego_pose=relative_pose(current, pose).astype(np.float32), ego_velocity=velocity,
+                                      ego_acceleration=acceleration, driving_command=command))
+            views = {name: Camera() for name in ("cam_f0", "cam_l0", "cam_l1", "cam_l2", "cam_r0", "cam_r1", "cam_r2", "cam_b0")}
+            for name, image in images.items():
+                views[name] = Camera(image=image)
+            cameras.append(Cameras(**views))
+            lidars.append(Lidar())
+        return AgentInput(ego_statuses=statuses, cameras=cameras, lidars=lidars)
+
+    @torch.no_grad()
+    def step(self, obs: Dict[str, Any], info: Dict[str, Any]) -> np.ndarray:
+        """One HUGSIM step -> the plan, float64 ``(8, 2)`` (right, forward) at 0.5 s."""
+        self._record(obs, info)
+        command = navsim_command(info["command"], self.command)
+        agent_input = self.agent_input(command)
+        features = {}
+        for builder in self.agent.get_feature_builders():
+            features.update(builder.compute_features(agent_input))
+        batch = {k: v.unsqueeze(0) for k, v in features.items()}
+        poses = self.agent.sample_trajectories(batch, [self.seed + self.step_count])[0, 0].float().cpu().numpy()
+        self.step_count += 1
+        plan = to_hugsim_plan(poses)
+        if plan.shape != (8, 2) or not np.isfinite(plan).all():
+            raise RuntimeError(f"the agent returned a plan of shape {plan.shape} with non-finite values")
+        return plan
+
+
+# ------------------------------------------------------------------------------------- transport
+
+
+def _fifo(path: Path) -> None:
+    if not path.exists():
+        os.mkfifo(path)
+
+
+def serve(planner: HugsimPlanner, episode_dir: Path, max_steps: Optional[int] = None) -> int:
+    """Answer HUGSIM over ``obs_pipe`` / ``plan_pipe`` in ``episode_dir`` until ``'Done'``; returns the
+    number of plans sent. The per-step seed is ``planner.seed + step``."""
+    episode_dir = Path(episode_dir)
+    obs_pipe, plan_pipe = episode_dir / "obs_pipe", episode_dir / "plan_pipe"
+    _fifo(obs_pipe)
+    _fifo(plan_pipe)
+    planner.reset()
+    sent = 0
+    while max_steps is None or sent < max_steps:
+        with open(obs_pipe, "rb") as handle:
+            message = handle.read()
+        try:
+            payload = pickle.loads(message)
+        except Exception:  # e.g. a numpy-2 pickle read by numpy 1: answer None rather than go silent
+            payload = None
+            _log_error(episode_dir, "could not unpickle the observation")
+        if isinstance(payload, str) and payload == "Done":
+            return sent
+        plan = None
+        if payload is not None:
+            try:
+                obs, info = payload
+                plan = planner.step(obs, info)
+            except Exception:
+                _log_error(episode_dir, f"step {sent}")
+        with open(plan_pipe, "wb") as handle:
+            handle.write(pickle.dumps(plan))
+        sent += 1
+    return sent
+
+
+def _log_error(episode_dir: Path, what: str) -> None:
+    with open(Path(episode_dir) / "wajepa_client_errors.log", "a") as log:
+        log.write(f"--- {what}\n{traceback.format_exc()}\n")
+    print(f"wajepa hugsim client: {what} failed; answered None (see wajepa_client_errors.log)", file=sys.stderr)
+
+
+def load_agent(checkpoint: str, overrides: Sequence[str] = (), agent_config: str = "wa_jepa_agent", device: str = "cuda"):
+    """The agent of a NAVSIM agent config (``agent_configs/agent/<agent_config>.yaml`` plus
+    ``config.<field>=value`` overrides) with ``checkpoint`` loaded, on ``device``, in eval mode."""
+    from hydra import compose, initialize_config_module
+    from hydra.utils import instantiate
+
+    with initialize_config_module("navsim_wajepa.agent_configs", version_base=None):
+        cfg = compose(config_name=f"agent/{agent_config}",
+                      overrides=[o if o.startswith("agent.") else f"agent.{o}" for o in overrides]).agent
+    cfg.checkpoint_path = str(checkpoint)
+    # the devkit's TrajectorySampling (nuPlan's when installed, the stand-in otherwise)
+    cfg.trajectory_sampling._target_ = "navsim_wajepa.devkit.TrajectorySampling"
+    agent = instantiate(cfg)
+    agent.initialize()
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        device = "cpu"
+    return agent.to(device).eval()
+
+
+def client_cli(argv: Optional[List[str]] = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m navsim_wajepa.closed_loop.hugsim",
+                                     description="WA-JEPA client of HUGSIM's closed loop (named pipes in EPISODE_DIR)")
+    parser.add_argument("episode_dir", type=Path)
+    parser.add_argument("--checkpoint", required=True, help="a Stage-2 checkpoint of this agent config")
+    parser.add_argument("--agent-config", default="wa_jepa_agent", help="agent config name (agent_configs/agent/)")
+    parser.add_argument("--command", choices=COMMANDS, default="ground_truth",
+                        help="ground_truth: HUGSIM's command (the paper); straight: fixed, as the LTF/DrivoR clients")
+    parser.add_argument("--seed", type=int, default=0, help="sampling seed of step 0; step k uses seed + k")
+    parser.add_argument("--device", default="cuda")
+    parser.add_argument("overrides", nargs="*", help="agent config overrides, e.g. config.num_sampling_steps=4")
+    args = parser.parse_args(argv)
+    if not args.episode_dir.is_dir():
+        parser.error(f"no episode folder {args.episode_dir}")
+    agent = load_agent(args.checkpoint, args.overrides, args.agent_config, args.device)
+    sent = serve(HugsimPlanner(agent, command=args.command, seed=args.seed), args.episode_dir)
+    print(f"wajepa hugsim client: {sent} plans sent, episode done")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(client_cli())
