@@ -38,6 +38,8 @@ import torch
 
 __all__ = [
     "HAVE_NAVSIM",
+    "NAVSIM_VERSION",
+    "agent_init_takes_trajectory_sampling",
     "NAVSIM_INTERVAL_LENGTH",
     "AbstractAgent",
     "AbstractFeatureBuilder",
@@ -164,6 +166,31 @@ if not _FORCE_STANDINS:
     except ImportError:
         # Neither devkit is on PyPI (and PyPI's unrelated "navsim" package fails these imports).
         HAVE_NAVSIM = False
+
+def _navsim_version() -> Optional[str]:
+    """The installed NAVSIM devkit's version ("1.1.0" for v1.1, "2.x" for v2), None with the stand-ins."""
+    if not HAVE_NAVSIM:
+        return None
+    try:
+        from importlib.metadata import version
+
+        return version("navsim")
+    except Exception:  # a source checkout on PYTHONPATH without metadata: tell v1 from v2 by its API
+        import inspect
+
+        return "2" if "trajectory_sampling" in inspect.signature(AbstractAgent.__init__).parameters else "1.1"
+
+
+NAVSIM_VERSION: Optional[str] = _navsim_version()
+
+
+def agent_init_takes_trajectory_sampling() -> bool:
+    """NAVSIM v2's ``AbstractAgent.__init__(trajectory_sampling, requires_scene)``; v1.1's takes only
+    ``requires_scene`` (the agent then keeps ``_trajectory_sampling`` itself)."""
+    import inspect
+
+    return "trajectory_sampling" in inspect.signature(AbstractAgent.__init__).parameters
+
 
 # NAVSIM's split loader, for scoring only; it has no stand-in (reading real splits needs NAVSIM's
 # metric-cache and map modules, which its import pulls in).

@@ -95,6 +95,21 @@ def _dataset(logs, agent, cache_path=None):
                                cache_path=cache_path, progress=False)
 
 
+def test_the_agent_constructs_and_plans_against_a_navsim_v1_1_shaped_abstract_agent(logs, monkeypatch):
+    from navsim_wajepa.agent import agent as agent_module
+
+    def v1_init(self, requires_scene: bool = False):  # NAVSIM v1.1: no trajectory_sampling argument
+        torch.nn.Module.__init__(self)
+        self.requires_scene = requires_scene
+
+    monkeypatch.setattr(agent_module.AbstractAgent, "__init__", v1_init)
+    monkeypatch.setattr(agent_module, "agent_init_takes_trajectory_sampling", lambda: False)
+    agent = WAJEPAAgent(None, tiny_agent_config())  # a v1.1 yaml passes no trajectory_sampling
+    assert agent._trajectory_sampling.num_poses == 8 and agent._trajectory_sampling.interval_length == 0.5
+    trajectory = agent.compute_trajectory(logs.get_agent_input_from_token(logs.tokens[0]))
+    assert trajectory.poses.shape == (8, 3)
+
+
 def test_an_unknown_camera_is_named_before_any_checkpoint_is_read():
     with pytest.raises(ValueError, match=r"cameras: \['cam_x'\] not among NAVSIM's cameras"):
         tiny_agent_config(cameras=("cam_f0", "cam_x"))

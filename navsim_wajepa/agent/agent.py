@@ -26,6 +26,7 @@ from ..devkit import (
     SensorConfig,
     Trajectory,
     TrajectorySampling,
+    agent_init_takes_trajectory_sampling,
 )
 from ..model.checkpoint import CheckpointError, load_lightning_state, load_state_strictly
 from ..model.image_encoders import transformers_version
@@ -45,9 +46,15 @@ TARGET_ENCODER_PREFIX = "model.target_encoder."
 class WAJEPAAgent(AbstractAgent):
     """WA-JEPA as a NAVSIM agent (camera-only; no lidar, no privileged scene at inference)."""
 
-    def __init__(self, trajectory_sampling: TrajectorySampling, config: Union[WAJEPAAgentConfig, Dict[str, Any], None] = None,
-                 checkpoint_path: Optional[str] = None):
-        super().__init__(trajectory_sampling=trajectory_sampling, requires_scene=False)
+    def __init__(self, trajectory_sampling: Optional[TrajectorySampling] = None,
+                 config: Union[WAJEPAAgentConfig, Dict[str, Any], None] = None, checkpoint_path: Optional[str] = None):
+        if trajectory_sampling is None:  # a NAVSIM v1.1-style agent yaml has no trajectory_sampling
+            trajectory_sampling = TrajectorySampling(time_horizon=4, interval_length=0.5)
+        if agent_init_takes_trajectory_sampling():  # NAVSIM v2
+            super().__init__(trajectory_sampling=trajectory_sampling, requires_scene=False)
+        else:  # NAVSIM v1.1: AbstractAgent.__init__(requires_scene) only
+            super().__init__(requires_scene=False)
+            self._trajectory_sampling = trajectory_sampling
         if config is None:
             config = WAJEPAAgentConfig()
         elif isinstance(config, dict):
