@@ -74,6 +74,8 @@ NAVSIM_SCORING_CONFIG_NAME = "default_run_pdm_score"
 NAVSIM_MAIN_MODULES: Dict[str, str] = {
     "one-stage": "navsim.planning.script.run_pdm_score_one_stage",
     "two-stage": "navsim.planning.script.run_pdm_score",
+    # NAVSIM v1.1 (another environment): the same file name computes v1 PDMS with the same config name
+    "v1": "navsim.planning.script.run_pdm_score",
 }
 PROTOCOLS = tuple(NAVSIM_MAIN_MODULES)
 EPDMS_FIX_COMMIT = "359c7f7"  # "Fix human filter bug (Issue #151)": EPDMS from here on, EPDMS* before
@@ -213,8 +215,18 @@ class PrecomputedTrajectoryAgent(AbstractAgent):
     as it does for an agent that fails. No sensors are loaded.
     """
 
-    def __init__(self, trajectory_sampling: Any, submission_path: str):
-        super().__init__(trajectory_sampling=trajectory_sampling, requires_scene=True)
+    def __init__(self, trajectory_sampling: Any = None, submission_path: Optional[str] = None):
+        if not submission_path:
+            raise ValueError("PrecomputedTrajectoryAgent needs submission_path (a seed's submission.pkl)")
+        if trajectory_sampling is None:  # NAVSIM v1.1's constant_velocity_agent yaml has none
+            from ..devkit import TrajectorySampling
+
+            trajectory_sampling = TrajectorySampling(time_horizon=4, interval_length=0.5)
+        if devkit.agent_init_takes_trajectory_sampling():
+            super().__init__(trajectory_sampling=trajectory_sampling, requires_scene=True)
+        else:  # NAVSIM v1.1
+            super().__init__(requires_scene=True)
+            self._trajectory_sampling = trajectory_sampling
         self._submission_path = str(submission_path)
         self._trajectories: Optional[Dict[str, Trajectory]] = None
 
@@ -734,10 +746,12 @@ def split_name(cfg: Any) -> str:
 
 
 def detect_protocol(cfg: Any) -> str:
-    """two-stage when the split has stage-two reactive synthetic scenes (navhard_two_stage,
-    warmup_two_stage, private_test_hard_two_stage), else one-stage (navtest, ...)."""
+    """v1 (PDMS) under NAVSIM v1.x; otherwise two-stage when the split has stage-two reactive synthetic
+    scenes (navhard_two_stage, warmup_two_stage, private_test_hard_two_stage), else one-stage (navtest, ...)."""
     from omegaconf import OmegaConf
 
+    if str(devkit.NAVSIM_VERSION or "").startswith("1"):
+        return "v1"
     reactive = OmegaConf.select(cfg, "train_test_split.scene_filter.reactive_synthetic_initial_tokens", default=None)
     return "two-stage" if reactive is not None else "one-stage"
 
@@ -939,15 +953,21 @@ def compute_trajectories_with_devkit(
     if synthetic and split != "navhard_two_stage" and "navhard_two_stage" in str(synthetic_scenes_path):
         logger.warning("split %s with the default navhard_two_stage synthetic paths; pass synthetic_sensor_path= and "
                        "synthetic_scenes_path= for this split (as NAVSIM's scripts do)", split)
-    loader = _scene_loader_class()(
-        data_path=Path(_resolved(cfg, "navsim_log_path")),
-        original_sensor_path=Path(_resolved(cfg, "original_sensor_path")),
-        scene_filter=scene_filter,
-        synthetic_sensor_path=Path(_resolved(cfg, "synthetic_sensor_path")) if synthetic else None,
-        synthetic_scenes_path=Path(synthetic_scenes_path) if synthetic else None,
-        sensor_config=agent.get_sensor_config(),
-    )
-    first_stage = list(loader.tokens_stage_one)
+    if protocol == "v1":  # NAVSIM v1.1's SceneLoader(data_path, sensor_blobs_path, scene_filter, sensor_config)
+        loader = _scene_loader_class()(
+            data_path=Path(_resolved(cfg, "navsim_log_path")), sensor_blobs_path=Path(_resolved(cfg, "sensor_blobs_path")),
+            scene_filter=scene_filter, sensor_config=agent.get_sensor_config(),
+        )
+    else:
+        loader = _scene_loader_class()(
+            data_path=Path(_resolved(cfg, "navsim_log_path")),
+            original_sensor_path=Path(_resolved(cfg, "original_sensor_path")),
+            scene_filter=scene_filter,
+            synthetic_sensor_path=Path(_resolved(cfg, "synthetic_sensor_path")) if synthetic else None,
+            synthetic_scenes_path=Path(synthetic_scenes_path) if synthetic else None,
+            sensor_config=agent.get_sensor_config(),
+        )
+    first_stage = list(getattr(loader, "tokens_stage_one", None) or loader.tokens)  # v1.1 has .tokens only
     second_stage = list(loader.reactive_tokens_stage_two or []) if protocol == "two-stage" else []
     tokens = first_stage + second_stage
     if not tokens:
@@ -1090,6 +1110,8 @@ def _score(args: argparse.Namespace, overrides: List[str]) -> int:
     seeds = [int(s) for s in seeds]
     if not _distinct_seeds(seeds):
         raise ScoringError(f"--seeds has duplicates: {seeds}")
+    if protocol == "v1" and args.with_filter_off:
+        raise ScoringError("--with-filter-off: NAVSIM v1 PDMS has no human-penalty filter")
     if args.overwrite and args.resume:
         raise ScoringError("--overwrite and --resume exclude each other")
     metric_cache_path = _resolved(cfg, "metric_cache_path")
@@ -1111,6 +1133,8 @@ def _score(args: argparse.Namespace, overrides: List[str]) -> int:
         record = out_dir / SPLIT_TOKENS_FILE
         _check_metric_cache(metric_cache_path, split, json.loads(record.read_text())["stage_one"] if record.is_file() else None)
     variant = detect_epdms_variant(root) if args.epdms_variant == "auto" else args.epdms_variant
+    if protocol == "v1":
+        variant = None  # v1 PDMS has neither EPDMS variant nor a human-penalty filter
     human_filter = bool(OmegaConf.select(cfg, "scorer.config.human_penalty_filter", default=None))
     module = NAVSIM_MAIN_MODULES[protocol]
 
@@ -1125,7 +1149,7 @@ def _score(args: argparse.Namespace, overrides: List[str]) -> int:
             "navsim_main": module,
             "metric_cache_path": metric_cache_path,
             "submission": str(seed_dir(out_dir, seed) / SUBMISSION_FILE),
-            "human_penalty_filter": False if filter_off else human_filter,
+            "human_penalty_filter": None if protocol == "v1" else (False if filter_off else human_filter),
             "checkpoint": identity["checkpoint"],
             "split_tokens": split_token_count(out_dir),
             "accepted_changes": accepted_changes,
@@ -1140,7 +1164,7 @@ def _score(args: argparse.Namespace, overrides: List[str]) -> int:
             _check_metric_cache(metric_cache_path, split, json.loads(record.read_text())["stage_one"])
         navsim_overrides = list(overrides)
         if failed:
-            if protocol != "one-stage":
+            if protocol == "two-stage":
                 raise ScoringError(f"{len(failed)} token(s) failed to load ({failures_file}); NAVSIM's two-stage scorer "
                                    "cannot score a split with missing stage-one tokens: repair the inputs or drop the "
                                    "tokens from the split, then delete the seed folders and rerun")
