@@ -19,7 +19,7 @@ COMMANDS: Dict[str, Tuple[str, str]] = {
     "score": ("navsim_wajepa.eval.multiseed:score_cli", "10-seed NAVSIM scoring through NAVSIM's evaluator"),
     "stats": ("navsim_wajepa.eval.stats:stats_cli", "seed statistics of NAVSIM score CSVs"),
     "demo": ("navsim_wajepa.demo:demo_cli", "the whole pipeline on the embedded synthetic world (CPU)"),
-    "study": ("navsim_wajepa.study.run:study_cli", "does it learn from its cameras? the toy-scale study of the paper's claims"),
+    "study": ("navsim_wajepa.study.main:study_cli", "does it learn from its cameras? the toy-scale study of the paper's claims"),
     "hugsim-stats": ("navsim_wajepa.closed_loop.hugsim_stats:hugsim_stats_cli", "HD-Score tables of HUGSIM closed-loop results"),
     "profile": ("navsim_wajepa.eval.profile:profile_cli", "FLOPs, memory, time and GPU-hour projections of an agent config"),
     "navsim-searchpath": ("navsim_wajepa.agent_configs.searchpath:searchpath_cli", "print the hydra.searchpath override for NAVSIM"),

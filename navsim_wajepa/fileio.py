@@ -124,3 +124,31 @@ def write_portable_pickle(path, obj: object) -> None:
     """Write ``dump_portable_pickle(obj)`` to ``path`` atomically (temporary name in the same
     folder, then renamed)."""
     atomic_write_bytes(path, dump_portable_pickle(obj))
+
+
+# --------------------------------------------------------------------------------------------
+# JPEG files
+# --------------------------------------------------------------------------------------------
+
+try:  # libjpeg-turbo bindings: optional (a NAVSIM environment may lack them)
+    import simplejpeg
+except ImportError:  # pragma: no cover - depends on the environment
+    simplejpeg = None
+
+
+def encode_jpeg(image_hwc: np.ndarray, quality: int = 90, subsampling: str = "420") -> bytes:
+    """One HxWx3 uint8 RGB image -> JPEG bytes (chroma ``subsampling`` "420" or "444"): libjpeg-turbo
+    via simplejpeg, else PIL (a NAVSIM environment may lack simplejpeg)."""
+    if subsampling not in ("420", "444"):
+        raise ValueError(f"subsampling must be '420' or '444', got {subsampling!r}")
+    if simplejpeg is not None:
+        return simplejpeg.encode_jpeg(image_hwc, quality=quality, colorspace="RGB", colorsubsampling=subsampling)
+    import io
+
+    from PIL import Image
+
+    buffer = io.BytesIO()
+    Image.fromarray(image_hwc).save(buffer, format="JPEG", quality=quality, subsampling=f"{subsampling[0]}:{subsampling[1]}:{subsampling[2]}")
+    return buffer.getvalue()
+
+

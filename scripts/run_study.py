@@ -4,7 +4,7 @@
     python scripts/run_study.py --quick --out runs/quick    # the same protocol in minutes
 """
 
-from navsim_wajepa.study.run import study_cli
+from navsim_wajepa.study.main import study_cli
 
 if __name__ == "__main__":
     raise SystemExit(study_cli())

@@ -74,7 +74,7 @@ def test_every_planner_is_one_switch_of_the_paper_recipe():
 
 @pytest.fixture(scope="module")
 def quick_study(tmp_path_factory):
-    from navsim_wajepa.study.run import study_cli
+    from navsim_wajepa.study.main import study_cli
 
     out = tmp_path_factory.mktemp("study")
     assert study_cli(["--quick", "--out", str(out), "--no-progress"]) == 0

@@ -288,9 +288,9 @@ def test_make_world_refuses_to_replace_data_it_did_not_write_unless_overwrite(tm
 
 
 def test_make_world_works_without_simplejpeg(tmp_path, monkeypatch):
-    from navsim_wajepa.data import cameras
+    from navsim_wajepa import fileio
 
-    monkeypatch.setattr(cameras, "simplejpeg", None)  # a NAVSIM environment without it: PIL writes the JPEGs
+    monkeypatch.setattr(fileio, "simplejpeg", None)  # a NAVSIM environment without it: PIL writes the JPEGs
     info = write_world(tmp_path / "w", split="mini", **SMALL_WORLD)
     image = next((info.sensor_dir / info.log_names[0] / "CAM_F0").glob("*.jpg"))
     assert Image.open(image).size == SMALL_WORLD["image_size"]

@@ -51,6 +51,8 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 
+from ..fileio import encode_jpeg
+
 try:
     import simplejpeg
 except ImportError:  # PIL fallbacks below
@@ -73,7 +75,6 @@ __all__ = [
     "default_jpeg_max_bytes",
     "encode_jpeg_payload",
     "decode_jpeg_payload",
-    "encode_jpeg",
 ]
 
 # Model view order: left, front, right, rear (paper / DESIGN section 3).
@@ -347,18 +348,6 @@ def default_jpeg_max_bytes(height: int, width: int) -> int:
     per image size keeps every cached sample the same shape.
     """
     return int(height) * int(width)
-
-
-def encode_jpeg(image_hwc: np.ndarray, quality: int = 90, subsampling: str = "420") -> bytes:
-    """One HxWx3 uint8 RGB image -> JPEG bytes (chroma ``subsampling`` "420" or "444"): libjpeg-turbo
-    via simplejpeg, else PIL (a NAVSIM environment may lack simplejpeg)."""
-    if subsampling not in ("420", "444"):
-        raise ValueError(f"subsampling must be '420' or '444', got {subsampling!r}")
-    if simplejpeg is not None:
-        return simplejpeg.encode_jpeg(image_hwc, quality=quality, colorspace="RGB", colorsubsampling=subsampling)
-    buffer = io.BytesIO()
-    Image.fromarray(image_hwc).save(buffer, format="JPEG", quality=quality, subsampling=f"{subsampling[0]}:{subsampling[1]}:{subsampling[2]}")
-    return buffer.getvalue()
 
 
 def encode_jpeg_payload(

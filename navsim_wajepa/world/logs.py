@@ -352,7 +352,7 @@ def camera_entries(rig: Sequence[CameraSpec], log_name: str, token: str) -> Dict
 def _write_sensors(
     root: Path, log_name: str, token: str, images: Dict[str, np.ndarray], points: Optional[np.ndarray], quality: int
 ) -> None:
-    from navsim_wajepa.data.cameras import encode_jpeg  # simplejpeg when installed, PIL otherwise
+    from navsim_wajepa.fileio import encode_jpeg  # simplejpeg when installed, PIL otherwise
 
     for name, img in images.items():
         (root / log_name / name).mkdir(parents=True, exist_ok=True)
