@@ -78,8 +78,10 @@ class StudySettings:
     training_seeds: Tuple[int, ...] = (0, 1, 2)
     sampling_seeds: Tuple[int, ...] = tuple(range(10))
     batch_size: int = 16
-    stage1_steps: int = 400
-    stage2_steps: int = 1200
+    # Sized to the 60-minute budget on 2 CPU cores: 21 Stage-2 and 12 Stage-1 runs. A first full run at
+    # 400 / 1200 steps took about 36 minutes per training seed (stopped after one seed, results unread).
+    stage1_steps: int = 150
+    stage2_steps: int = 500
     mlp_steps: int = 3000
     planners: Tuple[str, ...] = PLANNER_KEYS
     # the CPU-sized WA-JEPA every variant shares (a 2-block ViT of width 64, a 2-block predictor of
