@@ -49,8 +49,8 @@ class DemoSettings:
     train_logs: int = 12
     test_logs: int = 4
     frames: int = 60
-    stage1_steps: int = 300
-    stage2_steps: int = 1200
+    stage1_steps: int = 150  # three Stage-1 runs (flow, blind, regression) and two Stage-2 runs: < 10 min on 2 cores
+    stage2_steps: int = 600
     mlp_steps: int = 2000
     batch_size: int = 16
 
