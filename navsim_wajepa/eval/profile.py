@@ -343,6 +343,9 @@ def profile_cli(argv: Optional[List[str]] = None) -> int:
     parser.add_argument("--stage1-clips", type=int, default=NAVTRAIN_SAMPLES, help="clips in one Stage-1 epoch")
     parser.add_argument("--memory-gb", type=float, default=80.0, help="memory the batch-size estimate is for")
     parser.add_argument("--json", type=Path, default=None, help="also write the results here")
+    parser.add_argument("--no-warmup", action="store_true",
+                        help="time the pass right after the FLOP-counting one (2 passes per part instead of 3: the "
+                             "full-size config on a CPU)")
     args = parser.parse_args(argv)
     if args.batch < 1 or args.seeds < 1:
         parser.error("--batch and --seeds must be positive")
@@ -350,7 +353,7 @@ def profile_cli(argv: Optional[List[str]] = None) -> int:
         overrides = {**(TINY if args.tiny else {}), **_parse_overrides(args.overrides)}
         if torch.device(args.device).type == "cpu":
             overrides.setdefault("autocast_dtype", None)  # bf16 autocast is a CUDA setting of the agent
-        result = profile_config(overrides, args.batch, args.seeds, args.device, args.peak_tflops)
+        result = profile_config(overrides, args.batch, args.seeds, args.device, args.peak_tflops, warmup=not args.no_warmup)
     except (ValueError, TypeError) as error:
         print(f"wajepa profile: error: {error}", file=sys.stderr)
         return 2
