@@ -1,7 +1,7 @@
 """Forward time of our V-JEPA 2 encoder against Hugging Face transformers' VJEPA2 encoder (independent reference).
 
 Both models get the same random weights (HF's, mapped by our converter) and the same square crop-size input, where
-HF is exact (research/vjepa2.md 6.5); the script checks the outputs agree, then times interleaved forwards and
+HF is exact; the script checks the outputs agree, then times interleaved forwards and
 prints the median of each and the ratio ours / reference (goal <= 1.0), plus which SDPA kernel ran.
 
     python scripts/bench_encoder.py                       # CPU default, < 1 minute

@@ -31,7 +31,7 @@ def _hf_model():
 
 
 def _meta_names_from_hf(hf_state):
-    """Hand-written inverse of the HF conversion (research/vjepa2.md 3.2), independent of convert_hf_state_dict."""
+    """Hand-written inverse of the HF conversion, independent of convert_hf_state_dict."""
     meta = {}
     meta["patch_embed.proj.weight"] = hf_state["encoder.embeddings.patch_embeddings.proj.weight"]
     meta["patch_embed.proj.bias"] = hf_state["encoder.embeddings.patch_embeddings.proj.bias"]

@@ -1,4 +1,4 @@
-"""The devkit boundary: stand-ins carry the facts of the real NAVSIM interface (research/navsim.md).
+"""The devkit boundary: stand-ins carry the facts of the real NAVSIM interface (NAVSIM 359c7f7).
 
 The same expectations hold for the real devkit where it is installed (``HAVE_NAVSIM``).
 """

@@ -40,7 +40,7 @@ def _tiny(seed: int = 0, **kwargs) -> VJEPA2Encoder:
 
 
 # ----------------------------------------------------------------------------------------------------------------
-# A deliberately naive reference of research/vjepa2.md sections 1.2-1.3, written from the spec in float64, sharing
+# A deliberately naive reference of V-JEPA 2's attention and 3D RoPE, written from the released code's definition in float64, sharing
 # no code with the encoder (only its weights are read).
 
 

@@ -24,7 +24,7 @@ from navsim_wajepa.world import (  # noqa: E402
 )
 from navsim_wajepa.world.logs import CELL_SIZE_M, build_log_world  # noqa: E402
 
-# layer -> columns nuPlan's map API reads (research/navsim_maps.md section 2)
+# layer -> columns nuPlan's map API reads (nuplan-devkit v1.2)
 REQUIRED_COLUMNS = {
     "lanes_polygons": ["lane_fid", "lane_index", "lane_group_fid", "speed_limit_mps", "left_boundary_fid", "right_boundary_fid"],
     "lane_connectors": ["exit_lane_fid", "entry_lane_fid", "lane_group_connector_fid", "speed_limit_mps", "traffic_light_stop_line_fids"],

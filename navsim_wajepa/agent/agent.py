@@ -1,7 +1,7 @@
 """``WAJEPAAgent``: the NAVSIM agent of WA-JEPA.
 
 NAVSIM's training loop calls ``forward(features)`` and then ``compute_loss(features, targets,
-predictions)``; forward never sees targets (DESIGN.md 5.1). So ``forward`` encodes the history
+predictions)``; forward never sees targets. So ``forward`` encodes the history
 once and returns that encoding (and, in eval mode, a sampled trajectory); ``compute_loss``
 noises the targets, runs the joint predictor and returns L_Stage2, reusing the encoding.
 """

@@ -76,7 +76,7 @@ class FakeHugsim:
         image = np.empty((HEIGHT, WIDTH, 3), np.uint8)
         image[: HEIGHT // 2] = (120, 160, 210)  # sky
         image[HEIGHT // 2:] = (90, 90, 90)  # road
-        shift = int(40 * math.sin(self.time + hash(camera) % 7))
+        shift = int(40 * math.sin(self.time + CAMERAS.index(camera)))  # deterministic (str hash is salted)
         image[HEIGHT // 2:, WIDTH // 2 - 6 + shift:WIDTH // 2 + 6 + shift] = (240, 240, 240)  # lane marking
         return image
 

@@ -73,14 +73,6 @@ def to_hugsim_plan(poses: np.ndarray) -> np.ndarray:
     return np.stack([-poses[:, 1], poses[:, 0]], axis=1)
 
 
-def relative_pose(current: np.ndarray, other: np.ndarray) -> np.ndarray:
-    """``other`` (x, y, yaw) in the frame of ``current``."""
-    dx, dy = other[0] - current[0], other[1] - current[1]
-    cos, sin = np.cos(current[2]), np.sin(current[2])
-    yaw = (other[2] - current[2] + np.pi) % (2 * np.pi) - np.pi
-    return np.array([cos * dx + sin * dy, -sin * dx + cos * dy, yaw], dtype=np.float64)
-
-
 def _camera_image(obs: Dict[str, Any], name: str) -> np.ndarray:
     rgb = obs.get("rgb")
     if not isinstance(rgb, dict) or name not in rgb:
@@ -134,15 +126,23 @@ class HugsimPlanner:
 
     def agent_input(self, command: np.ndarray):
         """The NAVSIM ``AgentInput`` of the kept history (poses relative to the current one)."""
-        from ..devkit import AgentInput, Camera, Cameras, EgoStatus, Lidar
+        from ..devkit import (
+            CAMERA_FIELD_NAMES,
+            AgentInput,
+            Camera,
+            Cameras,
+            EgoStatus,
+            Lidar,
+            convert_absolute_to_relative_se2_array,
+        )
 
         steps = [self._steps[i] for i in self.history_indices()]
-        current = steps[-1][1]
+        local_poses = convert_absolute_to_relative_se2_array(steps[-1][1], np.stack([step[1] for step in steps]))
         statuses, cameras, lidars = [], [], []
-        for images, pose, velocity, acceleration in steps:
-            statuses.append(EgoStatus(ego_pose=relative_pose(current, pose).astype(np.float32), ego_velocity=velocity,
+        for (images, _, velocity, acceleration), pose in zip(steps, local_poses):
+            statuses.append(EgoStatus(ego_pose=pose.astype(np.float32), ego_velocity=velocity,
                                       ego_acceleration=acceleration, driving_command=command))
-            views = {name: Camera() for name in ("cam_f0", "cam_l0", "cam_l1", "cam_l2", "cam_r0", "cam_r1", "cam_r2", "cam_b0")}
+            views = {name: Camera() for name in CAMERA_FIELD_NAMES}
             for name, image in images.items():
                 views[name] = Camera(image=image)
             cameras.append(Cameras(**views))

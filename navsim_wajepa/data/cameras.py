@@ -77,7 +77,7 @@ __all__ = [
     "decode_jpeg_payload",
 ]
 
-# Model view order: left, front, right, rear (paper / DESIGN section 3).
+# Model view order: left, front, right, rear (the paper's camera order).
 CAMERA_ORDER: Tuple[str, ...] = ("cam_l0", "cam_f0", "cam_r0", "cam_b0")
 DEFAULT_IMAGE_SIZE: Tuple[int, int] = (256, 512)  # (height, width)
 

@@ -68,7 +68,7 @@ OPENSCENE_CAMERA_KEYS: Tuple[str, ...] = tuple(name.upper() for name in CAMERA_F
 CAMERA_ENTRY_KEYS: Tuple[str, ...] = (
     "data_path", "sensor2lidar_rotation", "sensor2lidar_translation", "cam_intrinsic", "distortion",
 )
-# What NAVSIM reads (research/navsim.md 3.3).
+# What NAVSIM reads.
 AGENT_INPUT_KEYS: Tuple[str, ...] = (
     "ego2global_translation", "ego2global_rotation", "ego_dynamic_state", "driving_command", "cams", "lidar_path",
 )

@@ -17,14 +17,13 @@ import json
 import platform
 import statistics
 import sys
-import time
 from pathlib import Path
 from typing import Any, Dict, List, Optional
 
 import torch
 
 from ..fileio import atomic_write_text
-from .profile import TINY, profile_config
+from .profile import TINY, profile_config, random_inputs, seconds
 
 SDPA_KERNEL_NAMES = {"flash": "flash", "efficient": "mem_efficient", "cudnn": "cudnn", "math": "math"}
 
@@ -57,25 +56,11 @@ def seeds_batched_vs_single(overrides: Dict[str, Any], device: torch.device, see
 
     cfg = WAJEPAAgentConfig(**overrides)
     agent = WAJEPAAgent(TrajectorySampling(time_horizon=4, interval_length=0.5), cfg).to(device).eval()
-    h, w = cfg.image_size
-    g = torch.Generator().manual_seed(0)
-    features = {"cameras": torch.randint(0, 256, (1, len(cfg.cameras), cfg.history_frames, 3, h, w), dtype=torch.uint8,
-                                         generator=g).to(device),
-                "ego_state": torch.randn(1, 8, generator=g).to(device),
-                "history_actions": torch.randn(1, cfg.history_frames, 3, generator=g).to(device)}
+    features = random_inputs(cfg, 1, device, torch.Generator().manual_seed(0))
 
     def timed(fn) -> float:
-        fn()
-        times = []
-        for _ in range(repeat):
-            if device.type == "cuda":
-                torch.cuda.synchronize(device)
-            start = time.perf_counter()
-            fn()
-            if device.type == "cuda":
-                torch.cuda.synchronize(device)
-            times.append(time.perf_counter() - start)
-        return statistics.median(times)
+        fn()  # warm-up
+        return statistics.median(seconds(fn, device) for _ in range(repeat))
 
     batched = timed(lambda: agent.sample_trajectories(features, list(range(seeds))))
     single = timed(lambda: [agent.sample_trajectories(features, [s]) for s in range(seeds)])

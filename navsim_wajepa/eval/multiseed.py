@@ -7,7 +7,7 @@ PDMS / EPDMS:
 1. **Trajectories.** NAVSIM's ``SceneLoader`` gives the split's tokens (``tokens_stage_one``; for
    two-stage splits also ``reactive_tokens_stage_two`` from the synthetic scenes). Every scene is
    encoded once and all seeds are sampled in one batched pass
-   (``agent.sample_trajectories(features, seeds) -> [B, S, 8, 3]``; DESIGN.md 5.4: seed k gives the
+   (``agent.sample_trajectories(features, seeds) -> [B, S, 8, 3]``: seed k gives the
    same trajectory alone or in a batch). Each seed's trajectories are stored as a NAVSIM
    submission pickle ``<out>/seed_<k>/submission.pkl`` with exactly the structure of
    ``run_create_submission_pickle.py``.
@@ -1129,9 +1129,15 @@ def _score(args: argparse.Namespace, overrides: List[str]) -> int:
         print(f"wajepa score: submission pickles in {out_dir}/seed_<k>/{SUBMISSION_FILE}")
         return 0
 
-    if plan.need_scoring or plan.need_scoring_filter_off:
-        record = out_dir / SPLIT_TOKENS_FILE
-        _check_metric_cache(metric_cache_path, split, json.loads(record.read_text())["stage_one"] if record.is_file() else None)
+    needs_scoring = bool(plan.need_scoring or plan.need_scoring_filter_off)
+
+    def check_cache() -> None:
+        """The cache exists, and holds the split's tokens once the trajectory pass has listed them."""
+        if needs_scoring:
+            record = out_dir / SPLIT_TOKENS_FILE
+            _check_metric_cache(metric_cache_path, split, json.loads(record.read_text())["stage_one"] if record.is_file() else None)
+
+    check_cache()  # before any sampling: a missing cache fails fast
     variant = detect_epdms_variant(root) if args.epdms_variant == "auto" else args.epdms_variant
     if protocol == "v1":
         variant = None  # v1 PDMS has neither EPDMS variant nor a human-penalty filter
@@ -1159,9 +1165,6 @@ def _score(args: argparse.Namespace, overrides: List[str]) -> int:
         submission = seed_dir(out_dir, seed) / SUBMISSION_FILE
         failures_file = out_dir / FAILURES_FILE
         failed = sorted(json.loads(failures_file.read_text())) if failures_file.is_file() else []
-        record = out_dir / SPLIT_TOKENS_FILE
-        if record.is_file():  # written by the trajectory pass: now the cache can be checked against the split
-            _check_metric_cache(metric_cache_path, split, json.loads(record.read_text())["stage_one"])
         navsim_overrides = list(overrides)
         if failed:
             if protocol == "two-stage":
@@ -1180,9 +1183,11 @@ def _score(args: argparse.Namespace, overrides: List[str]) -> int:
         write_seed_metadata(csv, seed_metadata(seed, filter_off))
         return csv
 
-    main_csvs, off_csvs = execute_plan(
-        out_dir, plan, lambda todo: compute_trajectories_with_devkit(cfg, protocol, out_dir, todo, args), score_seed
-    )
+    def compute_trajectories(todo: List[int]) -> None:
+        compute_trajectories_with_devkit(cfg, protocol, out_dir, todo, args)
+        check_cache()  # the split's tokens are listed now: a cache of another split is named before NAVSIM runs
+
+    main_csvs, off_csvs = execute_plan(out_dir, plan, compute_trajectories, score_seed)
     check_scored_tokens(out_dir, list(main_csvs) + list(off_csvs), args.allow_missing_tokens)
     # A run interrupted between NAVSIM's CSV and our sidecar leaves a CSV without metadata.
     for filter_off, csvs in ((False, main_csvs), (True, off_csvs)):

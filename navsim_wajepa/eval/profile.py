@@ -135,7 +135,8 @@ def count_flops(fn: Callable[[], Any]) -> Dict[str, Any]:
     return {"total": float(counter.get_total_flops()), "by_module": by_module, "attention": attention}
 
 
-def _timed(fn: Callable[[], Any], device: torch.device) -> float:
+def seconds(fn: Callable[[], Any], device: torch.device) -> float:
+    """Wall time of one call of ``fn``, with the device synchronised before and after."""
     if device.type == "cuda":
         torch.cuda.synchronize(device)
     start = time.perf_counter()
@@ -145,7 +146,9 @@ def _timed(fn: Callable[[], Any], device: torch.device) -> float:
     return time.perf_counter() - start
 
 
-def _inputs(cfg, batch: int, device: torch.device, generator: torch.Generator) -> Dict[str, torch.Tensor]:
+def random_inputs(cfg, batch: int, device: torch.device, generator: torch.Generator) -> Dict[str, torch.Tensor]:
+    """Random features and targets of ``batch`` scenes for an agent config (uint8 cameras, ego state, history,
+    future cameras, trajectory), on ``device``."""
     h, w = cfg.image_size
 
     def frames(n):
@@ -165,13 +168,13 @@ def _measure(name: str, batch: int, step: Callable[[], Any], device: torch.devic
     if warmup:
         step()
     _reset_peak(device)
-    seconds = _timed(step, device)
+    elapsed = seconds(step, device)
     # On the CPU the resident set is the process's: meaningful for the first profile of a process (what
     # `wajepa profile` runs); later ones in the same process reuse memory the allocator kept.
     peak = max(0, _peak(device) - (baseline if device.type != "cuda" else 0))
-    mfu = flops["total"] / seconds / (peak_tflops * 1e12) if peak_tflops else None
+    mfu = flops["total"] / elapsed / (peak_tflops * 1e12) if peak_tflops else None
     kind = "cuda max_memory_allocated" if device.type == "cuda" else "cpu peak resident set over the runtime's"
-    return PartCost(name, batch, flops["total"], flops["by_module"], flops["attention"], seconds, peak, kind, mfu)
+    return PartCost(name, batch, flops["total"], flops["by_module"], flops["attention"], elapsed, peak, kind, mfu)
 
 
 def _bytes(params: Sequence[torch.nn.Parameter]) -> int:
@@ -193,7 +196,7 @@ def profile_config(overrides: Dict[str, Any], batch: int = 1, seeds: int = 10, d
     cfg = WAJEPAAgentConfig(**overrides)
     peak = device_peak_tflops(dev, peak_tflops)
     g = torch.Generator().manual_seed(0)
-    data = _inputs(cfg, batch, dev, g)
+    data = random_inputs(cfg, batch, dev, g)
     agent = WAJEPAAgent(TrajectorySampling(time_horizon=4, interval_length=0.5), cfg).to(dev)
     optimizer = agent.get_optimizers()["optimizer"]
     groups: Dict[str, int] = {}

@@ -1,6 +1,6 @@
 """Load released V-JEPA 2 encoder weights (Meta ``.pt`` or Hugging Face ``facebook/vjepa2-*``) into VJEPA2Encoder.
 
-Formats (research/vjepa2.md section 3):
+Formats:
 
 - Meta ``.pt`` (``https://dl.fbaipublicfiles.com/vjepa2/vitl.pt``, ...): a dict with top-level ``encoder`` and
   ``target_encoder`` state dicts (plus ``predictor``, ``opt``, ``epoch``, ...), keys prefixed ``module.backbone.``.

@@ -1,7 +1,7 @@
 """V-JEPA 2 video encoder (ViT with tubelet patches and 3D RoPE), compatible with Meta's released weights.
 
 The architecture is exactly the one of the released checkpoints (facebookresearch/vjepa2,
-``src/models/vision_transformer.py`` with ``use_rope=True``; spec: /work/shared/research/vjepa2.md, section 1):
+``src/models/vision_transformer.py`` with ``use_rope=True``):
 
 - ``patch_embed.proj``: Conv3d(3, D, kernel = stride = (2, 16, 16)); tokens flattened (t', h', w') row-major.
 - ``blocks.{i}``: pre-norm blocks ``x + attn(norm1(x))``, ``x + mlp(norm2(x))`` with a fused ``attn.qkv``
@@ -67,7 +67,7 @@ def token_positions(
 def rope_tables(
     p_t: torch.Tensor, p_h: torch.Tensor, p_w: torch.Tensor, head_dim: int
 ) -> Tuple[torch.Tensor, torch.Tensor]:
-    """Cos and signed-sin tables [..., head_dim] (float32) of V-JEPA 2's 3D RoPE (research/vjepa2.md section 1.3).
+    """Cos and signed-sin tables [..., head_dim] (float32) of V-JEPA 2's 3D RoPE.
 
     Per axis a in (t, h, w), with d = rope_axis_dim(head_dim), m = d / 2 and w_j = 10000^(-j/m):
     theta_j = p_a * w_j, and the m angles are TILED over the d dims of that axis ([theta_0..theta_{m-1},
@@ -100,7 +100,7 @@ def rope_tables(
 
 
 def apply_rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
-    """V-JEPA 2 RoPE (research/vjepa2.md section 1.3): u'_i = u_i c_i + r_i s_i with r_{2k} = -u_{2k+1},
+    """V-JEPA 2 RoPE: u'_i = u_i c_i + r_i s_i with r_{2k} = -u_{2k+1},
     r_{2k+1} = u_{2k}; the minus sign lives in ``sin`` (see ``rope_tables``), so r becomes a plain pair swap."""
     pairs = x.unflatten(-1, (-1, 2))
     rotated = torch.stack((pairs[..., 1], pairs[..., 0]), dim=-1).flatten(-2)  # fresh tensor: in-place is safe

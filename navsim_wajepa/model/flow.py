@@ -6,7 +6,7 @@ prediction is turned into a velocity along the straight path and integrated with
 from t = 0 to t = 1. Future scene latents and normalised actions share this path (and, in one
 training sample, the same t).
 
-Seeds are a batch axis (DESIGN.md 5.4): :func:`make_noise` draws each batch element's noise from
+Seeds are a batch axis: :func:`make_noise` draws each batch element's noise from
 its own generator, so seed k gives the same sample whether it runs alone or inside a batch.
 """
 

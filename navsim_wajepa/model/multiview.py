@@ -10,7 +10,7 @@ RoPE temporal offset: ``time_offset`` (tubelets) is forwarded to the encoder and
 of every token, and the temporal embedding is indexed by the same absolute tubelet time ``time_offset + t'``. The
 intended use is: the history clip with ``time_offset=0`` (positions 0..T'_h-1) and the future clip, encoded on its
 own, with ``time_offset=T'_h`` (positions T'_h..), i.e. the positions it would have if history and future were one
-video. This matters because the released RoPE layout (tiled frequencies, research/vjepa2.md section 1.3) is not a
+video. This matters because the released RoPE layout (tiled frequencies) is not a
 true rotation, so a common temporal shift is NOT a no-op; the paper defaults (2 history + 4 future tubelets, 12
 frames) stay inside the 0..7 temporal range of V-JEPA 2's 16-frame pre-training.
 """
@@ -24,7 +24,7 @@ from torch import nn
 
 from navsim_wajepa.model.encoder import VJEPA2Encoder
 
-# V-JEPA 2 pre-processing: scale to [0, 1], then ImageNet normalisation (research/vjepa2.md section 2.1).
+# V-JEPA 2 pre-processing: scale to [0, 1], then ImageNet normalisation.
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 

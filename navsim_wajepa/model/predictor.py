@@ -1,4 +1,4 @@
-"""The MMDiT-style joint future-action flow predictor P_psi (paper Sec. Method; DESIGN.md 3, 5.3, 5.5).
+"""The MMDiT-style joint future-action flow predictor P_psi (paper Sec. Method).
 
 Three token streams share every block's attention but each has its own weights (MMDiT, Esser et
 al. 2024): per-stream normalisation/modulation, fused qkv, output projection and MLP.

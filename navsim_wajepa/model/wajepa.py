@@ -395,7 +395,7 @@ class WAJEPA(nn.Module):
     def stage2_loss(self, z_ctx: Tensor, future: Optional[Tensor], actions: Tensor, history_actions: Tensor,
                     ego_state: Tensor, generator: Optional[torch.Generator] = None
                     ) -> Tuple[Tensor, Dict[str, Tensor]]:
-        """Stage-2 step on a pre-encoded context (DESIGN.md 5.1): returns L_Stage2 and logs.
+        """Stage-2 step on a pre-encoded context (the context is encoded once, by the agent's forward): returns L_Stage2 and logs.
 
         Full-mask only: future images build the targets Z* and are never seen by the predictor.
         The action path uses the same linear flow in the normalised action space with the same

@@ -32,6 +32,9 @@ from ..eval.multiseed import (
 from ..eval.stats import seed_statistics
 from ..world import VISION_SITUATIONS
 from .metrics import group_masks
+from .protocol import planner
+from .report import interval_cell
+from .run import TEST_SPLIT
 
 PDMS_PLANNERS = ("cv", "ego_mlp", "ego_history_mlp", "wajepa", "blind")
 METRIC_CACHING_MODULE = "navsim.planning.script.run_metric_caching"
@@ -51,8 +54,6 @@ def _common_overrides(root: Path, split_config: str, metric_cache: Path) -> List
 def score_planners(runner, seeds: Sequence[int]) -> Dict[str, Any]:
     """Metric-cache the held-out split once, then score every planner of ``PDMS_PLANNERS`` that the
     study ran, for each training seed and each of ``seeds`` (sampling seeds of the stochastic ones)."""
-    from .run import TEST_SPLIT
-
     root, out = runner.root, runner.out / "pdms"
     if not (root / "maps").is_dir():
         raise FileNotFoundError(f"{root} has no nuPlan maps (install geopandas and pyogrio, then rerun the study)")
@@ -87,7 +88,7 @@ def score_planners(runner, seeds: Sequence[int]) -> Dict[str, Any]:
         summary = {g: (asdict(seed_statistics([r["groups"][g] for r in runs])) if groups[g] is not None else None)
                    for g in groups if g != "num_scored"}
         results[key] = {"runs": runs, "summary": summary}
-    return {"split": split_config, "sampling_seeds": list(seeds), "planners": results, "table": pdms_table(results, runner)}
+    return {"split": split_config, "sampling_seeds": list(seeds), "planners": results, "table": pdms_table(results)}
 
 
 def _per_token_scores(csv: Path) -> pd.Series:
@@ -108,18 +109,10 @@ def _group_pdms(per_seed: Sequence[pd.Series], tokens: Sequence[str], masks) -> 
     return out
 
 
-def pdms_table(results: Dict[str, Any], runner) -> str:
-    from .protocol import planner
-
-    def cell(stats):
-        if stats is None:
-            return "–"
-        low = stats["ci95_low"]
-        return f"{stats['mean']:.3f}" if low is None or not np.isfinite(low) else f"{stats['mean']:.3f} [{low:.3f}, {stats['ci95_high']:.3f}]"
-
+def pdms_table(results: Dict[str, Any]) -> str:
     groups = ("all", "vision", "free") + tuple(VISION_SITUATIONS)
     lines = ["| planner | scored scenes | " + " | ".join(groups) + " |", "|---" * (len(groups) + 2) + "|"]
     for key, result in results.items():
         scored = result["runs"][0]["groups"]["num_scored"]
-        lines.append(f"| {planner(key).label} | {scored} | " + " | ".join(cell(result["summary"].get(g)) for g in groups) + " |")
+        lines.append(f"| {planner(key).label} | {scored} | " + " | ".join(interval_cell(result["summary"].get(g), 3) for g in groups) + " |")
     return "\n".join(lines)

@@ -16,7 +16,7 @@ from ..world import SITUATIONS
 from .metrics import GROUPS, METRIC_LABELS
 
 
-def _cell(stats: Optional[Mapping[str, Any]], decimals: int = 2) -> str:
+def interval_cell(stats: Optional[Mapping[str, Any]], decimals: int = 2) -> str:
     """``mean [low, high]`` (95% t-interval over training seeds), or the mean alone for one run."""
     if stats is None:
         return "–"
@@ -33,7 +33,7 @@ def _table(results: Mapping[str, Any], groups, metric: str, decimals: int) -> Li
     lines = [head, "|---" * (len(groups) + 1) + "|"]
     for planner in results["planners"].values():
         n_runs = len(planner["runs"])
-        cells = [_cell(planner["summary"][g][metric], decimals) for g in groups]
+        cells = [interval_cell(planner["summary"][g][metric], decimals) for g in groups]
         lines.append(f"| {planner['label']} ({n_runs} run{'s' if n_runs > 1 else ''}) | " + " | ".join(cells) + " |")
     return lines
 
@@ -59,8 +59,8 @@ def results_table(results: Mapping[str, Any]) -> str:
     lines += ["", "FDE [m] and drivable-area violations, all held-out scenes:", "",
               "| planner | FDE [m] | drivable-area violations |", "|---|---|---|"]
     for planner in results["planners"].values():
-        lines.append(f"| {planner['label']} | {_cell(planner['summary']['all']['fde'])} | "
-                     f"{_cell(planner['summary']['all']['drivable_area_violation_rate'], 3)} |")
+        lines.append(f"| {planner['label']} | {interval_cell(planner['summary']['all']['fde'])} | "
+                     f"{interval_cell(planner['summary']['all']['drivable_area_violation_rate'], 3)} |")
     if results.get("pdms"):
         lines += ["", "PDMS, NAVSIM's one-stage scorer on the held-out logs:", "", results["pdms"]["table"]]
     lines += ["", "Goals (lower ADE and collision rate are better):", ""]
