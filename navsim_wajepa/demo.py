@@ -34,8 +34,8 @@ import torch
 
 from .agent.config import DEFAULT_SEEDS
 from .eval.stats import SeedStats, format_table, seed_statistics
-from .eval.temporal import target_referenced_pca, temporal_metrics
 from .fileio import atomic_write_text
+from .model.temporal import target_referenced_pca, temporal_metrics
 from .study import report as study_report
 from .study.protocol import StudySettings
 from .study.run import TEST_SPLIT, StudyRunner, run_stage1, stage1_name
@@ -67,7 +67,7 @@ class DemoSettings:
 
 def _held_out_clips(root: Path, image_size, max_clips: int = 16) -> torch.Tensor:
     """Up to 16 Stage-1 clips (4 history + 8 future frames) of the held-out logs."""
-    from .data.openscene import ClipDataset, ClipIndex
+    from .data.clips import ClipDataset, ClipIndex
 
     index = ClipIndex.from_data_root(root, TEST_SPLIT, num_history_frames=4, num_future_frames=8)
     dataset = ClipDataset(index, image_size)

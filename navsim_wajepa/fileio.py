@@ -18,6 +18,11 @@ import numpy as np
 PathLike = Union[str, Path]
 
 
+class CameraImageError(ValueError):
+    """A camera image is missing, corrupt or of an unexpected dtype/shape (raised by the image
+    readers of ``data/cameras.py`` and by the feature cache of ``devkit/training.py``)."""
+
+
 def _read_umask() -> int:
     # os.umask can only be read by setting it; done once, at import (normally single-threaded),
     # so no later write races a thread that creates files meanwhile

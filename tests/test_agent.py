@@ -8,32 +8,29 @@ import numpy as np
 import pytest
 import torch
 from _openscene_fixture import write_openscene_tree
+from conftest import tiny_test_config
 from torch.utils.data import DataLoader
 
 from navsim_wajepa.agent.agent import WAJEPAAgent
 from navsim_wajepa.agent.config import WAJEPAAgentConfig
 from navsim_wajepa.agent.normalization import ActionNormalizer, compute_action_stats
 from navsim_wajepa.data.cameras import CAMERA_ORDER
-from navsim_wajepa.data.openscene import OpenSceneLogs
 from navsim_wajepa.devkit import SceneFilter, Trajectory, TrajectorySampling
-from navsim_wajepa.model.checkpoint import CheckpointError
-from navsim_wajepa.train.navsim_loop import (
+from navsim_wajepa.devkit.scene_loading import OpenSceneLogs
+from navsim_wajepa.devkit.training import (
     AgentLightningModule,
     SceneFeatureDataset,
     scene_entries,
     train_agent,
 )
+from navsim_wajepa.model.checkpoint import CheckpointError
 
 SAMPLING = TrajectorySampling(time_horizon=4, interval_length=0.5)
 
 
 def tiny_agent_config(**overrides) -> WAJEPAAgentConfig:
-    base = dict(encoder_arch="vit_tiny", activation_checkpointing=False, image_size=(32, 64), predictor_width=32,
-                predictor_depth=2, predictor_heads=4, warmup_steps=2, total_steps=50, lr_encoder=1e-3,
-                lr_scene_projector=1e-3, lr_predictor=1e-3, autocast_dtype=None,
-                action_mean=[[2.0 * (i + 1), 0.0, 0.0] for i in range(8)], action_std=[3.0, 1.0, 0.2])
-    base.update(overrides)
-    return WAJEPAAgentConfig(**base)
+    base = dict(action_mean=[[2.0 * (i + 1), 0.0, 0.0] for i in range(8)], action_std=[3.0, 1.0, 0.2])
+    return tiny_test_config(**{**base, **overrides})
 
 
 @pytest.fixture(scope="module")

@@ -34,11 +34,11 @@ from navsim_wajepa.devkit import (
     SensorConfig,
     Trajectory,
     TrajectorySampling,
-    convert_absolute_to_relative_se2_array,
-    yaw_from_quaternion,
 )
+from navsim_wajepa.geometry import convert_absolute_to_relative_se2_array, yaw_from_quaternion
 
-PACKAGE_ROOT = Path(devkit.__file__).resolve().parent
+PACKAGE_ROOT = Path(devkit.__file__).resolve().parent.parent  # navsim_wajepa/
+BOUNDARY = PACKAGE_ROOT / "devkit" / "__init__.py"
 NO_DEFAULT = "<required>"
 
 # Facts of navsim/common/dataclasses.py @ 359c7f7 and nuplan trajectory_sampling.py @ v1.2:
@@ -148,7 +148,7 @@ def test_method_signatures_equal_navsim(class_name, method):
 @pytest.mark.parametrize("class_name", sorted(EXPECTED_MODULES))
 def test_classes_come_from_the_real_module_paths_or_from_the_stand_in(class_name):
     module = getattr(devkit, class_name).__module__
-    assert module == (EXPECTED_MODULES[class_name] if HAVE_NAVSIM else "navsim_wajepa.devkit")
+    assert module == (EXPECTED_MODULES[class_name] if HAVE_NAVSIM else "navsim_wajepa.devkit.standins")
 
 
 def test_interval_length_and_agent_base_classes():
@@ -368,7 +368,15 @@ def test_forcing_stand_ins_by_environment_variable():
     env = dict(os.environ, NAVSIM_WAJEPA_FORCE_STANDINS="1")
     code = "import navsim_wajepa.devkit as d; print(d.HAVE_NAVSIM, d.Scene.__module__)"
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout
-    assert out.split() == ["False", "navsim_wajepa.devkit"]
+    assert out.split() == ["False", "navsim_wajepa.devkit.standins"]
+
+
+def test_stand_ins_are_imported_only_without_the_devkit():
+    code = "import sys, navsim_wajepa.devkit as d; print(d.HAVE_NAVSIM, 'navsim_wajepa.devkit.standins' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    have_navsim, standins_loaded = out.split()
+    assert have_navsim == str(HAVE_NAVSIM)
+    assert standins_loaded == str(not HAVE_NAVSIM)
 
 
 def _imported_top_level_modules(path: Path):
@@ -381,15 +389,15 @@ def _imported_top_level_modules(path: Path):
             yield node.module.split(".")[0]
 
 
-def test_only_devkit_py_imports_navsim_or_nuplan():
+def test_only_the_devkit_package_init_imports_navsim_or_nuplan():
     offenders = []
     files = sorted(PACKAGE_ROOT.rglob("*.py"))
-    assert PACKAGE_ROOT / "devkit.py" in files and len(files) > 3
+    assert BOUNDARY in files and len(files) > 3
     for path in files:
-        if path == PACKAGE_ROOT / "devkit.py":
+        if path == BOUNDARY:
             continue
         found = {name for name in _imported_top_level_modules(path) if name in ("navsim", "nuplan")}
         if found:
             offenders.append(f"{path.relative_to(PACKAGE_ROOT)} imports {sorted(found)}")
     assert offenders == []
-    assert {"navsim", "nuplan"} <= set(_imported_top_level_modules(PACKAGE_ROOT / "devkit.py"))
+    assert {"navsim", "nuplan"} <= set(_imported_top_level_modules(BOUNDARY))

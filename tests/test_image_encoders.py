@@ -29,8 +29,8 @@ def _video(batch: int = 2, frames: int = 4, height: int = 32, width: int = 64, s
 
 
 def _model_config(family: str, **overrides) -> WAJEPAConfig:
-    base = dict(encoder_family=family, encoder_arch="vit_tiny", image_size=(32, 64), predictor_width=32,
-                predictor_depth=1, predictor_heads=2)
+    base = dict(encoder_family=family, encoder_arch="vit_tiny", activation_checkpointing=False, image_size=(32, 64),
+                predictor_width=32, predictor_depth=1, predictor_heads=2)
     if family == "vjepa2":
         base["encoder_overrides"] = {"embed_dim": 32, "num_heads": 2}
     else:
@@ -259,9 +259,9 @@ def test_missing_transformers_gives_an_install_hint(monkeypatch):
 
 
 def test_checkpoint_from_another_transformers_version_says_so(tmp_path):
-    from navsim_wajepa.agent.callbacks import SOFTWARE_KEY, EMATargetCallback
+    from navsim_wajepa.devkit.training import AgentLightningModule
     from navsim_wajepa.model.checkpoint import CheckpointError
-    from navsim_wajepa.train.navsim_loop import AgentLightningModule
+    from navsim_wajepa.train.callbacks import SOFTWARE_KEY, EMATargetCallback
 
     trained = _agent("siglip2")
     checkpoint = {"state_dict": AgentLightningModule(trained).state_dict()}

@@ -458,10 +458,9 @@ def test_cli_rejects_arguments_that_are_neither_options_nor_overrides(tmp_path):
 
 def test_real_tiny_agent_batched_seeds_match_seed_by_seed_through_the_sampling_pass():
     from navsim_wajepa.agent.agent import WAJEPAAgent
-    from navsim_wajepa.agent.config import WAJEPAAgentConfig
+    from navsim_wajepa.agent.config import tiny_agent_config
 
-    config = WAJEPAAgentConfig(encoder_arch="vit_tiny", activation_checkpointing=False, image_size=(64, 128),
-                               predictor_width=64, predictor_depth=2, predictor_heads=4, autocast_dtype=None)
+    config = tiny_agent_config()
     torch.manual_seed(0)
     agent = WAJEPAAgent(SAMPLING, config).eval()
     with torch.no_grad():  # untrained zero-initialised outputs would make every seed identical

@@ -9,14 +9,9 @@ import torch
 from _openscene_fixture import CAMERA_KEYS, camera_colour, write_log, write_openscene_tree
 
 from navsim_wajepa.data.cameras import CameraImageError
-from navsim_wajepa.data.openscene import (
-    ClipDataset,
-    ClipIndex,
-    OpenSceneError,
-    OpenSceneLogs,
-    default_sensor_config,
-)
+from navsim_wajepa.data.clips import ClipDataset, ClipIndex
 from navsim_wajepa.devkit import HAVE_NAVSIM, SceneFilter, SensorConfig
+from navsim_wajepa.devkit.scene_loading import OpenSceneError, OpenSceneLogs, default_sensor_config
 
 SPLIT = "mini"
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from navsim_wajepa.eval.temporal import (
+from navsim_wajepa.model.temporal import (
     as_step_location_tokens,
     change_magnitude_ratio,
     directional_similarity_collapse_gap,

@@ -13,8 +13,8 @@ H, W = 32, 64
 
 
 def tiny_config(**overrides) -> WAJEPAConfig:
-    base = dict(stage=2, encoder_arch="vit_tiny", image_size=(H, W), predictor_width=32, predictor_depth=2,
-                predictor_heads=4, num_cameras=2)
+    base = dict(stage=2, encoder_arch="vit_tiny", activation_checkpointing=False, image_size=(H, W), predictor_width=32,
+                predictor_depth=2, predictor_heads=4, num_cameras=2)
     base.update(overrides)
     return WAJEPAConfig(**base)
 
@@ -71,7 +71,7 @@ def test_stage1_loss_covers_only_masked_future_tokens():
     x = clips()
     g = torch.Generator().manual_seed(3)
     _, logs = model.stage1_loss(x[:, :, :4], x[:, :, 4:], generator=g)
-    pred, target, _ = model._last_prediction
+    pred, target = model.predict_future_one_step(x[:, :, :4], x[:, :, 4:], generator=g)
     # Hybrid: the Full-mask rows count every future token, the Patch-mask rows fewer.
     assert 0 < logs["masked_tokens"] <= model.num_future_tokens
     assert pred.shape == target.shape == (2, model.num_future_tokens, model.embed_dim)

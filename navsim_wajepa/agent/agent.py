@@ -31,8 +31,8 @@ from ..devkit import (
 from ..model.checkpoint import CheckpointError, load_lightning_state, load_state_strictly
 from ..model.image_encoders import transformers_version
 from ..model.wajepa import WAJEPA
+from ..train.callbacks import SOFTWARE_KEY, EMATargetCallback, LossTermsCallback
 from ..train.optim import build_optimizer
-from .callbacks import SOFTWARE_KEY, EMATargetCallback, LossTermsCallback
 from .config import WAJEPAAgentConfig
 from .features import WAJEPAFeatureBuilder
 from .normalization import ActionNormalizer, validate_action_stats
@@ -59,15 +59,16 @@ class WAJEPAAgent(AbstractAgent):
             config = WAJEPAAgentConfig()
         elif isinstance(config, dict):
             config = WAJEPAAgentConfig(**config)
-        if int(round(trajectory_sampling.num_poses)) != 8:
-            raise ValueError(f"WA-JEPA predicts 8 poses at 0.5 s; trajectory_sampling has {trajectory_sampling.num_poses}")
+        if int(round(trajectory_sampling.num_poses)) != config.num_action_steps:
+            raise ValueError(f"config.num_action_steps={config.num_action_steps} but trajectory_sampling has "
+                             f"{trajectory_sampling.num_poses} poses: set one to the other (the paper: 8 poses at 0.5 s)")
         self._config = config
         self._checkpoint_path = checkpoint_path
         # Scoring passes a checkpoint: the EMA target encoder is a training-only module and is
         # not built then; initialize() drops exactly its keys.
         self.model = WAJEPA(config.model_config(), build_target_encoder=checkpoint_path is None)
         # Persistent buffers: saved with the weights, restored (and compared) by initialize().
-        self.normalizer = ActionNormalizer(config.action_mean, config.action_std)
+        self.normalizer = ActionNormalizer(config.action_mean, config.action_std, num_steps=config.num_action_steps)
         self.last_logs: Dict[str, Tensor] = {}
         if checkpoint_path is None:
             self._initialise_weights()
@@ -161,7 +162,7 @@ class WAJEPAAgent(AbstractAgent):
 
     def get_training_callbacks(self) -> List[pl.Callback]:
         cfg = self._config
-        return [EMATargetCallback(cfg.ema_momentum, cfg.ema_momentum), LossTermsCallback()]
+        return [EMATargetCallback(cfg.ema_momentum_start, cfg.ema_momentum_end), LossTermsCallback()]
 
     def compute_trajectory(self, agent_input: AgentInput) -> Trajectory:
         """Like NAVSIM's default, but on the model's device, under autocast on CUDA, with the

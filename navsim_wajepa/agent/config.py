@@ -1,13 +1,24 @@
 """Configuration of the WA-JEPA NAVSIM agent (the paper's recipe by default).
 
+``WAJEPAAgentConfig`` *is* a ``WAJEPAConfig`` (the model's config, the one source of every model
+field and default) plus what only the agent needs: which cameras, where the weights come from,
+the action normalisation, the feature cache format, the optimiser and the inference seeds. So
+every ablation of the paper stays one ``agent.config.<field>=`` override. The model fields the
+agent derives are not settable: ``stage`` (2), ``num_cameras`` (``len(cameras)``), ``masking``
+(Stage 2 always uses Full-mask), ``encoder_config_path`` (an image family's checkpoint folder),
+and ``action_dim`` / ``ego_state_dim`` (fixed by NAVSIM's trajectories and our feature builder).
+``num_action_steps`` must equal the trajectory sampling's ``num_poses`` (checked by the agent).
+
 The hydra yaml ``agent_configs/agent/wa_jepa_agent.yaml`` instantiates this dataclass as
-``agent.config``; every ablation of the paper is one field here (see the README's config
-reference).
+``agent.config``; a test keeps its values equal to the defaults here, and every other yaml of
+that folder sets only what it changes. ``tiny_agent_config`` reads the CPU-sized preset from
+``wa_jepa_agent_tiny.yaml``, its one definition.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
+from pathlib import Path
 from typing import Any, Dict, List, Optional, Tuple
 
 from ..model.masking import MaskingConfig
@@ -16,34 +27,22 @@ from ..model.wajepa import WAJEPAConfig
 # Paper: "a fixed set of 10 seeds"; the paper does not list them, ours are 0..9.
 DEFAULT_SEEDS: Tuple[int, ...] = tuple(range(10))
 
+AGENT_CONFIG_DIR = Path(__file__).resolve().parent.parent / "agent_configs" / "agent"
+
 
 @dataclass
-class WAJEPAAgentConfig:
-    # -- model (see WAJEPAConfig for meaning)
-    encoder_family: str = "vjepa2"  # vjepa2 | mae | siglip2 | dinov3 (ablation a: set encoder_checkpoint to its HF dir)
-    encoder_arch: str = "vit_large"
-    encoder_overrides: Dict[str, Any] = field(default_factory=dict)
-    activation_checkpointing: bool = True
-    blind: bool = False  # study control: constant grey images at training and test (ego state + history only)
+class WAJEPAAgentConfig(WAJEPAConfig):
+    # -- model fields the agent derives (see the module docstring); every other field of
+    #    WAJEPAConfig is inherited with its default and meaning
+    stage: int = field(default=2, init=False)
+    num_cameras: int = field(default=4, init=False)
+    masking: MaskingConfig = field(default_factory=lambda: MaskingConfig(strategy="full"), init=False)
+    encoder_config_path: Optional[str] = field(default=None, init=False)
+    action_dim: int = field(default=3, init=False)
+    ego_state_dim: int = field(default=8, init=False)
+
+    # -- cameras (the model sees them in this order)
     cameras: Tuple[str, ...] = ("cam_l0", "cam_f0", "cam_r0", "cam_b0")
-    history_frames: int = 4
-    future_frames: int = 8
-    image_size: Tuple[int, int] = (256, 512)  # (H, W)
-    predictor_width: int = 768
-    predictor_depth: int = 12
-    predictor_heads: int = 12
-    predictor_mlp_ratio: float = 4.0
-    causal_context: bool = False  # False: full joint attention (paper); True: causal context with K/V cache (speed variant)
-    future_objective: str = "flow"  # flow | regression | none
-    stage2_design: str = "joint"  # joint | cascaded
-    time_sampling: str = "logit_normal"
-    time_mean: float = 0.0
-    time_std: float = 1.0
-    num_sampling_steps: int = 4
-    lambda_future: float = 1.0
-    lambda_act: float = 1.0
-    action_conditioning: str = "tokens+modulation"  # tokens+modulation | tokens (ego state and history also modulate the action stream)
-    ema_momentum: float = 0.99925
 
     # -- initialisation (applied at construction: NAVSIM never calls initialize() in training)
     encoder_checkpoint: Optional[str] = None  # V-JEPA 2 .pt or HF dir / .safetensors; image families: their HF dir
@@ -80,46 +79,38 @@ class WAJEPAAgentConfig:
         unknown = [c for c in self.cameras if c not in CAMERA_FIELD_NAMES]
         if unknown or not self.cameras:
             raise ValueError(f"cameras: {unknown or 'none given'} not among NAVSIM's cameras {list(CAMERA_FIELD_NAMES)}")
-        self.image_size = tuple(int(v) for v in self.image_size)  # type: ignore[assignment]
+        self.num_cameras = len(self.cameras)
+        # An image encoder's architecture is its checkpoint's config.json (read at construction; the
+        # weights themselves are loaded only when training starts from it).
+        self.encoder_config_path = self.encoder_checkpoint if self.encoder_family != "vjepa2" else None
+        self.encoder_overrides = dict(self.encoder_overrides)
         self.eval_seeds = tuple(int(s) for s in self.eval_seeds)
         if self.camera_cache not in ("uint8", "jpeg"):
             raise ValueError(f"camera_cache must be 'uint8' or 'jpeg', got {self.camera_cache!r}")
-        self.model_config()  # validate the model fields early, with the model's own messages
+        super().__post_init__()  # the model fields, with the model's own messages
         if self.encoder_family != "vjepa2" and self.stage1_checkpoint:
             raise ValueError(f"stage1_checkpoint is set, but encoder_family={self.encoder_family!r} has no Stage 1 "
                              "(ablation a): set stage1_checkpoint=null and encoder_checkpoint to its HF directory")
 
     def model_config(self) -> WAJEPAConfig:
-        return WAJEPAConfig(
-            stage=2,
-            encoder_family=self.encoder_family,
-            encoder_arch=self.encoder_arch,
-            encoder_overrides=dict(self.encoder_overrides),
-            # An image encoder's architecture is its checkpoint's config.json (read at construction; the
-            # weights themselves are loaded only when training starts from it).
-            encoder_config_path=self.encoder_checkpoint if self.encoder_family != "vjepa2" else None,
-            activation_checkpointing=self.activation_checkpointing,
-            blind=self.blind,
-            num_cameras=len(self.cameras),
-            history_frames=self.history_frames,
-            future_frames=self.future_frames,
-            image_size=self.image_size,
-            predictor_width=self.predictor_width,
-            predictor_depth=self.predictor_depth,
-            predictor_heads=self.predictor_heads,
-            predictor_mlp_ratio=self.predictor_mlp_ratio,
-            causal_context=self.causal_context,
-            future_objective=self.future_objective,
-            time_sampling=self.time_sampling,
-            time_mean=self.time_mean,
-            time_std=self.time_std,
-            num_sampling_steps=self.num_sampling_steps,
-            masking=MaskingConfig(strategy="full"),
-            stage2_design=self.stage2_design,
-            lambda_future=self.lambda_future,
-            lambda_act=self.lambda_act,
-            action_conditioning=self.action_conditioning,
-            num_action_steps=8,
-            ema_momentum_start=self.ema_momentum,
-            ema_momentum_end=self.ema_momentum,
-        )
+        """The model's part of this config, as the model's own dataclass."""
+        values = {f.name: getattr(self, f.name) for f in fields(WAJEPAConfig)}
+        return WAJEPAConfig(**{**values, "masking": MaskingConfig(strategy="full"),
+                               "encoder_overrides": dict(self.encoder_overrides)})
+
+def agent_preset_overrides(name: str) -> Dict[str, Any]:
+    """The ``config:`` block of ``agent_configs/agent/<name>.yaml``: what that preset changes
+    from the defaults (hydra's ``_target_`` / ``_convert_`` keys dropped)."""
+    from omegaconf import OmegaConf
+
+    path = AGENT_CONFIG_DIR / f"{name}.yaml"
+    if not path.is_file():
+        raise FileNotFoundError(f"no agent config {name!r}: {path} does not exist")
+    block = OmegaConf.to_container(OmegaConf.load(path).get("config", {}), resolve=True)
+    return {key: value for key, value in block.items() if not key.startswith("_")}
+
+
+def tiny_agent_config(**overrides: Any) -> WAJEPAAgentConfig:
+    """The CPU-sized preset ``wa_jepa_agent_tiny`` (tiny ViT, tiny predictor, 64x128 images), with
+    ``overrides`` on top: what the tests, the demo, ``wajepa profile --tiny`` and the study build on."""
+    return WAJEPAAgentConfig(**{**agent_preset_overrides("wa_jepa_agent_tiny"), **overrides})

@@ -99,8 +99,8 @@ def compute_action_stats(trajectories: Iterable[np.ndarray], names: Optional[Seq
 
 def _trajectories_from_logs(log_dir: Path, num_poses: int, num_history: int, frame_interval: int):
     """The future trajectories of every window of every log, and where each came from."""
-    from ..data.openscene import list_log_files, load_log
-    from ..devkit import convert_absolute_to_relative_se2_array, global_pose_from_frame_dict
+    from ..devkit.scene_loading import list_log_files, load_log
+    from ..geometry import convert_absolute_to_relative_se2_array, global_pose_from_frame_dict
 
     out, names, longest = [], [], 0
     for path in list_log_files(log_dir):
@@ -122,7 +122,7 @@ def _trajectories_from_logs(log_dir: Path, num_poses: int, num_history: int, fra
 
 
 def _trajectories_from_cache(cache_dir: Path, target_name: str, key: str) -> List[np.ndarray]:
-    from ..train.navsim_loop import load_feature_target_from_pickle
+    from ..devkit.training import load_feature_target_from_pickle
 
     files = sorted(cache_dir.glob(f"*/*/{target_name}.gz"))
     if not files:

@@ -23,24 +23,23 @@ from .config import WAJEPAAgentConfig
 from .features import camera_features
 from .normalization import ActionNormalizer
 
-NUM_TRAJECTORY_POSES = 8
-
 
 class WAJEPATargetBuilder(AbstractTargetBuilder):
     def __init__(self, config: WAJEPAAgentConfig):
         self._config = config
-        self._normalizer = ActionNormalizer(config.action_mean, config.action_std)
+        self._normalizer = ActionNormalizer(config.action_mean, config.action_std, num_steps=config.num_action_steps)
+        self._num_poses = config.num_action_steps
 
     def get_unique_name(self) -> str:
         return "wa_jepa_target"
 
     def compute_targets(self, scene: Scene) -> Dict[str, Tensor]:
         cfg = self._config
-        poses = np.asarray(scene.get_future_trajectory(NUM_TRAJECTORY_POSES).poses, dtype=np.float64)
-        if poses.shape != (NUM_TRAJECTORY_POSES, 3) or not np.isfinite(poses).all():
+        poses = np.asarray(scene.get_future_trajectory(self._num_poses).poses, dtype=np.float64)
+        if poses.shape != (self._num_poses, 3) or not np.isfinite(poses).all():
             raise ValueError(
                 f"scene {scene.scene_metadata.initial_token}: future trajectory must be finite with shape "
-                f"({NUM_TRAJECTORY_POSES}, 3), got {poses.shape}"
+                f"({self._num_poses}, 3), got {poses.shape}"
             )
         trajectory = torch.from_numpy(poses.astype(np.float32))
         targets: Dict[str, Tensor] = {

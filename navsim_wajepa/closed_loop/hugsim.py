@@ -133,8 +133,8 @@ class HugsimPlanner:
             Cameras,
             EgoStatus,
             Lidar,
-            convert_absolute_to_relative_se2_array,
         )
+        from ..geometry import convert_absolute_to_relative_se2_array
 
         steps = [self._steps[i] for i in self.history_indices()]
         local_poses = convert_absolute_to_relative_se2_array(steps[-1][1], np.stack([step[1] for step in steps]))

@@ -51,7 +51,8 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 
-from ..fileio import encode_jpeg
+from ..devkit.constants import MODEL_CAMERA_ORDER
+from ..fileio import CameraImageError, encode_jpeg
 
 try:
     import simplejpeg
@@ -78,7 +79,7 @@ __all__ = [
 ]
 
 # Model view order: left, front, right, rear (the paper's camera order).
-CAMERA_ORDER: Tuple[str, ...] = ("cam_l0", "cam_f0", "cam_r0", "cam_b0")
+CAMERA_ORDER: Tuple[str, ...] = MODEL_CAMERA_ORDER
 DEFAULT_IMAGE_SIZE: Tuple[int, int] = (256, 512)  # (height, width)
 
 # Fast (DCT-scaled) vs full-decode JPEG path, 8-bit levels; see module docstring for measurements.
@@ -87,10 +88,6 @@ FAST_DECODE_P999_ABS_BOUND = 10
 
 ImageSize = Tuple[int, int]
 PathLike = Union[str, Path]
-
-
-class CameraImageError(ValueError):
-    """A camera image is missing, corrupt or of an unexpected dtype/shape."""
 
 
 # Every reader says the same about 4-channel images (a CMYK JPEG or an RGBA file): Stage 1's JPEG

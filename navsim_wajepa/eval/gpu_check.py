@@ -23,7 +23,7 @@ from typing import Any, Dict, List, Optional
 import torch
 
 from ..fileio import atomic_write_text
-from .profile import TINY, profile_config, random_inputs, seconds
+from .profile import profile_config, random_inputs, seconds, tiny_overrides
 
 SDPA_KERNEL_NAMES = {"flash": "flash", "efficient": "mem_efficient", "cudnn": "cudnn", "math": "math"}
 
@@ -89,7 +89,7 @@ def jpeg_gpu_vs_cpu(device: torch.device, size=(256, 512), images: int = 8, qual
 
 def run_checks(out: Path, tiny: bool, batches: List[int], device: Optional[str] = None) -> Dict[str, Any]:
     dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    overrides: Dict[str, Any] = dict(TINY) if tiny else {}
+    overrides: Dict[str, Any] = tiny_overrides() if tiny else {}
     if dev.type != "cuda":
         overrides["autocast_dtype"] = None
     report: Dict[str, Any] = {"machine": {"platform": platform.platform(), "python": platform.python_version(),

@@ -26,7 +26,7 @@ import shapely
 from shapely import affinity
 from shapely.geometry.base import BaseGeometry
 
-from ..devkit import normalize_angle
+from ..geometry import normalize_angle
 from ..vehicle import EGO_LENGTH, EGO_REAR_AXLE_TO_CENTER, EGO_WIDTH
 
 # nuPlan get_pacifica_parameters(): front_length 4.049, rear_length 1.127, width 2 * 1.1485;

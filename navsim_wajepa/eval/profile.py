@@ -41,7 +41,8 @@ BF16_PEAK_TFLOPS: Dict[str, float] = {
 }
 NAVTRAIN_SAMPLES = 103_288  # navtrain scenes: one Stage-2 epoch
 NAVTEST_SCENES = 12_146  # navtest scenes: one 10-seed scoring pass
-TINY = dict(encoder_arch="vit_tiny", image_size=(32, 64), predictor_width=64, predictor_depth=2, predictor_heads=4)
+# `--tiny`: the tiny agent preset at 32x64 images, so that the test profiles in seconds
+TINY_IMAGE_SIZE = (32, 64)
 
 
 @dataclass
@@ -58,6 +59,13 @@ class PartCost:
     memory_kind: str  # "cuda max_memory_allocated" | "cpu peak resident set"
     mfu: Optional[float] = None
     memory_breakdown: Dict[str, int] = field(default_factory=dict)
+
+
+def tiny_overrides() -> Dict[str, Any]:
+    """``--tiny``: the tiny agent preset (``wa_jepa_agent_tiny``) at ``TINY_IMAGE_SIZE``."""
+    from ..agent.config import agent_preset_overrides
+
+    return {**agent_preset_overrides("wa_jepa_agent_tiny"), "image_size": TINY_IMAGE_SIZE}
 
 
 def device_peak_tflops(device: torch.device, override: Optional[float] = None) -> Optional[float]:
@@ -218,7 +226,7 @@ def profile_config(overrides: Dict[str, Any], batch: int = 1, seeds: int = 10, d
         loss.backward()
         optimizer.step()
         if target is not None:
-            agent.model.update_target_encoder(cfg.ema_momentum)
+            agent.model.update_target_encoder(cfg.ema_momentum_start)
 
     stage2 = _measure("stage2_train_step", batch, stage2_step, dev, peak, warmup, baseline)
     trainable = [p for p in agent.parameters() if p.requires_grad]
@@ -353,7 +361,7 @@ def profile_cli(argv: Optional[List[str]] = None) -> int:
     if args.batch < 1 or args.seeds < 1:
         parser.error("--batch and --seeds must be positive")
     try:
-        overrides = {**(TINY if args.tiny else {}), **_parse_overrides(args.overrides)}
+        overrides = {**(tiny_overrides() if args.tiny else {}), **_parse_overrides(args.overrides)}
         if torch.device(args.device).type == "cpu":
             overrides.setdefault("autocast_dtype", None)  # bf16 autocast is a CUDA setting of the agent
         result = profile_config(overrides, args.batch, args.seeds, args.device, args.peak_tflops, warmup=not args.no_warmup)

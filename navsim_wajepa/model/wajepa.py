@@ -31,11 +31,13 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from . import cascaded
 from . import encoder as encoder_lib
 from .checkpoint import load_vjepa2_encoder
 from .flow import euler_sample, interpolate, make_noise, sample_flow_time, seed_generators
 from .image_encoders import IMAGE_ENCODER_FAMILIES, build_image_encoder, load_image_encoder_weights
-from .masking import MaskingConfig, fill_and_scatter, masked_mse, sample_future_masks
+from .losses import action_loss, future_loss, stage2_total_loss
+from .masking import MaskingConfig, fill_and_scatter, sample_future_masks
 from .multiview import IMAGENET_MEAN, IMAGENET_STD, MultiViewEncoder
 from .predictor import ContextCache, PredictorConfig, build_predictor
 
@@ -54,7 +56,7 @@ class WAJEPAConfig:
     encoder_arch: str = "vit_large"  # V-JEPA 2 size (vjepa2 only)
     encoder_overrides: Dict[str, object] = field(default_factory=dict)  # e.g. {"embed_dim": 64} for tests
     encoder_config_path: Optional[str] = None  # image families: the HF checkpoint whose config.json defines the model
-    activation_checkpointing: bool = False
+    activation_checkpointing: bool = True  # recompute ViT and predictor blocks in backward: the full size needs it
     # Study control, not a paper setting: every camera image is replaced by a constant grey before the
     # encoder (training targets included), so the model sees only the ego state and history poses.
     blind: bool = False
@@ -146,26 +148,6 @@ def normalize_target(latents: Tensor) -> Tensor:
     return F.layer_norm(latents, (latents.shape[-1],))
 
 
-def future_loss(pred: Tensor, target: Tensor, mask: Optional[Tensor] = None) -> Tensor:
-    """Eq. L_future (= L_Stage1): (1/N) || Z_hat_future - sg(Z*_future) ||_2^2 over the N future
-    tokens in the loss (the masked ones; every future token under Full-mask)."""
-    target = target.detach()
-    if mask is None:
-        return F.mse_loss(pred.float(), target.float())
-    return masked_mse(pred.float(), target.float(), mask)
-
-
-def action_loss(pred: Tensor, target: Tensor) -> Tensor:
-    """Eq. L_act: (1/K) sum_k || y_hat_k - y_k ||_2^2 in the normalised action space (mean over
-    the 3 channels as well, so the scale does not depend on the action width)."""
-    return F.mse_loss(pred.float(), target.float())
-
-
-def stage2_loss(l_future: Tensor, l_act: Tensor, lambda_future: float, lambda_act: float) -> Tensor:
-    """Eq. L_Stage2 = lambda_future L_future + lambda_act L_act."""
-    return lambda_future * l_future + lambda_act * l_act
-
-
 def ema_update(target: nn.Module, online: nn.Module, momentum: float) -> None:
     """EMA of the target encoder: theta_bar <- mu theta_bar + (1 - mu) theta."""
     with torch.no_grad():
@@ -214,25 +196,20 @@ class WAJEPA(nn.Module):
         if cfg.has_future_stream or cfg.has_cascade_future:
             self.mask_token = nn.Parameter(torch.zeros(dim))
             nn.init.trunc_normal_(self.mask_token, std=0.02)
-        self.predictor = build_predictor(self._predictor_config(dim))
-        # The cascaded ablation (table c, row 2) has a separate future predictor: a predictor
-        # with a future stream and no action tokens, whose predicted latents feed the action
-        # predictor as extra (detached) context.
+        self.predictor = build_predictor(self.predictor_config(dim))
+        # The cascaded ablation (table c, row 2) adds a separate future predictor (model/cascaded.py).
         self.cascade_future: Optional[nn.Module] = None
         if cfg.has_cascade_future:
-            future_cfg = self._predictor_config(dim)
-            future_cfg.context_grid = tuple(self.history_grid)
-            future_cfg.action_stream = False
-            future_cfg.future_stream = True
-            self.cascade_future = build_predictor(future_cfg)
+            self.cascade_future = build_predictor(cascaded.future_predictor_config(self.predictor_config(dim),
+                                                                                     self.history_grid))
 
     # ------------------------------------------------------------------ construction
-    def _predictor_config(self, dim: int) -> PredictorConfig:
+    def predictor_config(self, dim: int) -> PredictorConfig:
+        """The joint predictor's configuration for an encoder of width ``dim``."""
         cfg = self.cfg
         context_grid = self.history_grid
         if cfg.has_cascade_future:
-            # The cascaded baseline injects sg(predicted future latents) as extra context tokens.
-            context_grid = (self.history_grid[0] + self.future_grid[0],) + tuple(self.history_grid[1:])
+            context_grid = cascaded.action_context_grid(self.history_grid, self.future_grid)
         return PredictorConfig(
             width=cfg.predictor_width,
             depth=cfg.predictor_depth,
@@ -347,29 +324,27 @@ class WAJEPA(nn.Module):
                             generator: Optional[torch.Generator] = None) -> Tuple[Tensor, Dict[str, Tensor]]:
         """``stage1_loss`` on an already encoded context ``Z_ctx`` and targets ``Z*_future`` (the
         future clip is still needed: Patch-mask rows encode its visible tokens)."""
-        self._last_prediction = None
         masks = sample_future_masks(
             z_ctx.shape[0], self.cfg.num_cameras, tuple(self.future_grid), self.cfg.masking, generator=generator,
             device=z_ctx.device,
         )
         z_cond = self.future_condition(future, masks)
         target_mask = masks.target.flatten(1)
-        pred, t = self._predict_future(z_ctx, z_cond, targets, generator)
+        pred, t = self.predict_future(z_ctx, z_cond, targets, generator)
         loss = future_loss(pred, targets, target_mask)
         logs = {
             "loss_future": loss.detach(),
             "masked_tokens": target_mask.float().sum(1).mean(),
             "full_mask_fraction": masks.is_full.float().mean(),
         }
-        self._last_prediction = (pred.detach(), targets, t)
         return loss, logs
 
-    def _noisy_future(self, targets: Tensor, t: Tensor, generator: Optional[torch.Generator]) -> Tensor:
+    def noisy_future(self, targets: Tensor, t: Tensor, generator: Optional[torch.Generator]) -> Tensor:
         """Z_t: the targets on the flow path at time t (``flow.interpolate``) with fresh Gaussian noise."""
         noise = torch.randn(targets.shape, device=targets.device, dtype=targets.dtype, generator=generator)
         return interpolate(targets, noise, t)
 
-    def _predict_future(self, z_ctx: Tensor, z_cond: Tensor, targets: Tensor, generator: Optional[torch.Generator],
+    def predict_future(self, z_ctx: Tensor, z_cond: Tensor, targets: Tensor, generator: Optional[torch.Generator],
                         t: Optional[Tensor] = None, predictor: Optional[nn.Module] = None
                         ) -> Tuple[Tensor, Optional[Tensor]]:
         """One training prediction of the clean future latents and its flow time (flow: from Z_t at time
@@ -379,13 +354,13 @@ class WAJEPA(nn.Module):
         batch = z_ctx.shape[0]
         if self.cfg.future_objective == "flow":
             if t is None:
-                t = self._sample_time(batch, z_ctx.device, generator)
-            out = predictor(z_ctx, t, future_cond=z_cond, z_t=self._noisy_future(targets, t, generator))
+                t = self.sample_time(batch, z_ctx.device, generator)
+            out = predictor(z_ctx, t, future_cond=z_cond, z_t=self.noisy_future(targets, t, generator))
             return out.future, t
         out = predictor(z_ctx, torch.ones(batch, device=z_ctx.device), future_cond=z_cond, z_t=None)
         return out.future, None
 
-    def _sample_time(self, batch: int, device: torch.device, generator: Optional[torch.Generator]) -> Tensor:
+    def sample_time(self, batch: int, device: torch.device, generator: Optional[torch.Generator]) -> Tensor:
         return sample_flow_time(
             batch, device, mode=self.cfg.time_sampling, mean=self.cfg.time_mean, std=self.cfg.time_std,
             generator=generator,
@@ -402,32 +377,23 @@ class WAJEPA(nn.Module):
         flow time t as the future latents."""
         if self.cfg.stage != 2:
             raise RuntimeError("stage2_loss needs a Stage-2 model (cfg.stage=2)")
-        self._last_prediction = None
         batch = z_ctx.shape[0]
         device = z_ctx.device
-        t = self._sample_time(batch, device, generator)
+        t = self.sample_time(batch, device, generator)
         y_noise = torch.randn(actions.shape, device=device, dtype=actions.dtype, generator=generator)
         y_t = interpolate(actions, y_noise, t)
         targets = self.future_targets(future) if self.cfg.needs_targets else None
         if targets is not None and future is None:
             raise ValueError("Stage-2 training with a future objective needs the future camera clip")
 
-        logs: Dict[str, Tensor] = {}
         if self.cfg.stage2_design == "cascaded":
-            context = z_ctx
-            l_future = z_ctx.new_zeros(())
-            if targets is not None:
-                pred_future, _ = self._predict_future(z_ctx, self.full_mask_condition(batch), targets, generator,
-                                                      t=t, predictor=self._cascade_future_predictor())
-                l_future = future_loss(pred_future, targets)
-                context = self._cascade_context(z_ctx, pred_future.detach())
-            out = self.predictor(context, t, y_t=y_t, history_actions=history_actions, ego_state=ego_state)
-            l_act = action_loss(out.action, actions)
+            l_future, l_act = cascaded.stage2_losses(self, z_ctx, targets, t, y_t, actions, history_actions, ego_state,
+                                                     generator)
         else:
             z_cond = self.full_mask_condition(batch)
             z_t = None
             if targets is not None and self.cfg.future_objective == "flow":
-                z_t = self._noisy_future(targets, t, generator)
+                z_t = self.noisy_future(targets, t, generator)
             out = self.predictor(
                 z_ctx, t, future_cond=z_cond, z_t=z_t, y_t=y_t, history_actions=history_actions, ego_state=ego_state
             )
@@ -438,22 +404,8 @@ class WAJEPA(nn.Module):
                 # Joint design without future supervision: the future output is unused; a zero
                 # multiple keeps every parameter in the graph so DDP's reducer stays happy.
                 l_future = 0.0 * out.future.float().sum()
-            if targets is not None:
-                self._last_prediction = (out.future.detach(), targets, t)
-        loss = stage2_loss(l_future, l_act, self.cfg.lambda_future if targets is not None else 1.0, self.cfg.lambda_act)
-        logs.update({"loss_future": l_future.detach(), "loss_action": l_act.detach()})
-        return loss, logs
-
-    def _cascade_future_predictor(self) -> nn.Module:
-        assert self.cascade_future is not None, "cascaded design without a future objective has no future predictor"
-        return self.cascade_future
-
-    def _cascade_context(self, z_ctx: Tensor, future_latents: Tensor) -> Tensor:
-        """Per camera, append the predicted future tokens after the history tokens in time."""
-        b, c = z_ctx.shape[0], self.cfg.num_cameras
-        hist = z_ctx.reshape(b, c, -1, z_ctx.shape[-1])
-        fut = future_latents.reshape(b, c, -1, future_latents.shape[-1]).to(hist.dtype)
-        return torch.cat([hist, fut], dim=2).flatten(1, 2)
+        loss = stage2_total_loss(l_future, l_act, self.cfg.lambda_future if targets is not None else 1.0, self.cfg.lambda_act)
+        return loss, {"loss_future": l_future.detach(), "loss_action": l_act.detach()}
 
     # ------------------------------------------------------------------ inference
     @torch.no_grad()
@@ -486,21 +438,10 @@ class WAJEPA(nn.Module):
         noise["action"] = make_noise(act_shape, generators, device, z_ctx.dtype)
 
         if self.cfg.stage2_design == "cascaded":
-            if self.cfg.needs_targets:
-                fut = self._sample_cascade_future(z_ctx, noise.get("future"), s)
-                ctx_arg, cache = self._sampling_context(self.predictor, self._cascade_context(rep(z_ctx), fut), 1)
-            else:
-                ctx_arg, cache = self._sampling_context(self.predictor, z_ctx, s)
-
-            def predict(state: Dict[str, Tensor], t: Tensor) -> Dict[str, Tensor]:
-                out = self.predictor(ctx_arg, t, y_t=state["action"], history_actions=hist, ego_state=ego,
-                                     context_cache=cache)
-                return {"action": out.action}
-
-            result = euler_sample(predict, {"action": noise["action"]}, num_steps=self.cfg.num_sampling_steps)
+            result = cascaded.sample_actions(self, z_ctx, noise, hist, ego, s)
         else:
             cond = self.full_mask_condition(b * s)
-            ctx_arg, cache = self._sampling_context(self.predictor, z_ctx, s)
+            ctx_arg, cache = self.sampling_context(self.predictor, z_ctx, s)
 
             def predict(state: Dict[str, Tensor], t: Tensor) -> Dict[str, Tensor]:
                 out = self.predictor(ctx_arg, t, future_cond=cond, z_t=state.get("future"), y_t=state["action"],
@@ -519,7 +460,7 @@ class WAJEPA(nn.Module):
             out["future"] = result["future"].reshape(b, s, *fut_shape)
         return out
 
-    def _sampling_context(self, predictor: nn.Module, context: Tensor, seeds_per_scene: int
+    def sampling_context(self, predictor: nn.Module, context: Tensor, seeds_per_scene: int
                           ) -> Tuple[Optional[Tensor], Optional[ContextCache]]:
         """(context, context_cache) arguments of ``predictor`` for ``seeds_per_scene`` samples of each
         scene row of ``context``: with a causal context its keys/values are computed once per scene and
@@ -529,20 +470,6 @@ class WAJEPA(nn.Module):
         if seeds_per_scene == 1:
             return context, None
         return context.repeat_interleave(seeds_per_scene, dim=0), None
-
-    def _sample_cascade_future(self, z_ctx: Tensor, noise: Optional[Tensor], s: int) -> Tensor:
-        predictor = self._cascade_future_predictor()
-        b = z_ctx.shape[0]
-        cond = self.full_mask_condition(b * s)
-        ctx, cache = self._sampling_context(predictor, z_ctx, s)
-        if self.cfg.future_objective == "regression" or noise is None:
-            return predictor(ctx, torch.ones(b * s, device=z_ctx.device), future_cond=cond, z_t=None,
-                             context_cache=cache).future
-
-        def predict(state: Dict[str, Tensor], t: Tensor) -> Dict[str, Tensor]:
-            return {"future": predictor(ctx, t, future_cond=cond, z_t=state["future"], context_cache=cache).future}
-
-        return euler_sample(predict, {"future": noise}, num_steps=self.cfg.num_sampling_steps)["future"]
 
     @torch.no_grad()
     def predict_future_one_step(self, history: Tensor, future: Tensor, t: Optional[Tensor] = None,
@@ -557,7 +484,7 @@ class WAJEPA(nn.Module):
     def predict_future_one_step_encoded(self, z_ctx: Tensor, targets: Tensor, t: Optional[Tensor] = None,
                                         generator: Optional[torch.Generator] = None) -> Tuple[Tensor, Tensor]:
         """``predict_future_one_step`` on an already encoded context and targets."""
-        pred, _ = self._predict_future(z_ctx, self.full_mask_condition(z_ctx.shape[0]), targets, generator, t=t)
+        pred, _ = self.predict_future(z_ctx, self.full_mask_condition(z_ctx.shape[0]), targets, generator, t=t)
         return pred, targets
 
     def update_target_encoder(self, momentum: float) -> None:

@@ -26,6 +26,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from typing import Any, Dict, Optional, Tuple
 
+from ..agent.config import agent_preset_overrides
+
 PAPER_RECIPE: Dict[str, Any] = {}  # the agent's defaults are the paper's: joint, flow, full joint attention
 
 
@@ -84,12 +86,12 @@ class StudySettings:
     stage2_steps: int = 500
     mlp_steps: int = 3000
     planners: Tuple[str, ...] = PLANNER_KEYS
-    # the CPU-sized WA-JEPA every variant shares (a 2-block ViT of width 64, a 2-block predictor of
-    # width 64); learning rates for training from scratch on a CPU, not the paper's fine-tuning ones
+    # the CPU-sized WA-JEPA every variant shares: the tiny preset (a 2-block ViT of width 64, a 2-block
+    # predictor of width 64) with learning rates for training from scratch on a CPU, not the paper's
+    # fine-tuning ones; the image size and the step budget are the settings' own (image_size, stage2_steps)
     agent: Dict[str, Any] = field(default_factory=lambda: dict(
-        encoder_arch="vit_tiny", activation_checkpointing=False, predictor_width=64, predictor_depth=2,
-        predictor_heads=4, lr_encoder=1e-3, lr_scene_projector=3e-3, lr_predictor=3e-3, warmup_steps=50,
-        ema_momentum=0.99, autocast_dtype=None))
+        agent_preset_overrides("wa_jepa_agent_tiny"), lr_encoder=1e-3, lr_scene_projector=3e-3, lr_predictor=3e-3,
+        warmup_steps=50))
     stage1_optim: Dict[str, Any] = field(default_factory=lambda: dict(
         lr_encoder=1e-3, lr_scene_projector=3e-3, lr_predictor=3e-3, warmup_steps=20))
 

@@ -30,12 +30,12 @@ from tqdm.auto import tqdm
 from ..agent.agent import WAJEPAAgent
 from ..agent.config import WAJEPAAgentConfig
 from ..agent.normalization import compute_action_stats
-from ..data.openscene import OpenSceneLogs
 from ..devkit import SceneFilter, SensorConfig, TrajectorySampling
+from ..devkit.scene_loading import OpenSceneLogs
+from ..devkit.training import SceneFeatureDataset, scene_entries, train_agent
 from ..eval import openloop
 from ..eval.baselines import constant_velocity_trajectory, train_ego_mlp
 from ..fileio import atomic_write_text
-from ..train.navsim_loop import SceneFeatureDataset, scene_entries, train_agent
 from ..train.pretrain import compose_config, run_pretrain
 from .metrics import goal_checks, group_masks, group_values, over_training_seeds, per_scene_metrics
 from .protocol import Planner, StudySettings, planner
@@ -123,9 +123,9 @@ def _tags():
 
 
 def agent_config(settings: StudySettings, p: Planner, stats: Dict[str, Any], stage1_checkpoint: Optional[str]) -> WAJEPAAgentConfig:
-    return WAJEPAAgentConfig(**settings.agent, **p.agent, image_size=settings.image_size, total_steps=settings.stage2_steps,
-                             action_mean=stats["action_mean"], action_std=stats["action_std"],
-                             stage1_checkpoint=stage1_checkpoint)
+    return WAJEPAAgentConfig(**{**settings.agent, **p.agent, "image_size": settings.image_size,
+                                "total_steps": settings.stage2_steps, "action_mean": stats["action_mean"],
+                                "action_std": stats["action_std"], "stage1_checkpoint": stage1_checkpoint})
 
 
 def run_stage1(root: Path, out: Path, settings: StudySettings, overrides: Dict[str, Any], seed: int) -> Dict[str, Any]:
@@ -137,7 +137,7 @@ def run_stage1(root: Path, out: Path, settings: StudySettings, overrides: Dict[s
            "trainer.enable_progress_bar=false", "trainer.enable_model_summary=false", "trainer.check_val_every_n_epoch=100000",
            f"model.encoder_arch={a['encoder_arch']}", f"model.predictor_width={a['predictor_width']}",
            f"model.predictor_depth={a['predictor_depth']}", f"model.predictor_heads={a['predictor_heads']}",
-           f"model.ema_momentum_start={a['ema_momentum']}", f"model.ema_momentum_end={a['ema_momentum']}"]
+           f"model.ema_momentum_start={a['ema_momentum_start']}", f"model.ema_momentum_end={a['ema_momentum_end']}"]
     cli += [f"optim.{k}={v}" for k, v in settings.stage1_optim.items()]
     cli += [f"model.{k}={json.dumps(v) if isinstance(v, bool) else v}" for k, v in overrides.items()]
     return run_pretrain(compose_config(cli, "pretrain_tiny"))
@@ -178,7 +178,7 @@ class StudyRunner:
         self.out.mkdir(parents=True, exist_ok=True)
         write_study_world(self.root, s, self.progress)
         t = self._stamp("world", t)
-        base = WAJEPAAgentConfig(**s.agent, image_size=s.image_size)
+        base = WAJEPAAgentConfig(**{**s.agent, "image_size": s.image_size})
         self.data = StudyData.load(self.root, s, WAJEPAAgent(SAMPLING, base), self.progress)
         train = self.data.stacked(self.data.train_set, ("ego_state", "history_actions", "trajectory"))
         self.train_inputs = train

@@ -24,11 +24,12 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torch.utils.data import DataLoader, Sampler, Subset
 
-from ..agent.callbacks import EMATargetCallback
-from ..data.openscene import ClipDataset, ClipIndex, list_log_files
+from ..data.clips import ClipDataset, ClipIndex
+from ..devkit.scene_loading import list_log_files
 from ..model.checkpoint import load_lightning_state, load_state_strictly
 from ..model.masking import MaskingConfig
 from ..model.wajepa import WAJEPA, WAJEPAConfig
+from .callbacks import EMATargetCallback
 from .optim import build_optimizer
 
 logger = logging.getLogger(__name__)
@@ -81,7 +82,7 @@ class Stage1Module(pl.LightningModule):
         return loss
 
     def validation_step(self, batch: Dict[str, torch.Tensor], batch_idx: int) -> None:
-        from ..eval.temporal import temporal_metrics
+        from ..model.temporal import temporal_metrics
 
         history, future = self._split(batch)
         g = torch.Generator(device=self.device)

@@ -32,7 +32,8 @@ config:
   lambda_future: 1.0
   lambda_act: 1.0
   action_conditioning: tokens+modulation   # tokens+modulation | tokens: how ego state and history reach the action stream
-  ema_momentum: 0.99925
+  ema_momentum_start: 0.99925    # constant, as V-JEPA 2 (a linear schedule when the two differ)
+  ema_momentum_end: 0.99925
   # Initialisation: a Stage-1 checkpoint (paper default) or, without one, V-JEPA 2 weights.
   stage1_checkpoint: null
   encoder_checkpoint: null      # e.g. /path/to/vitl.pt (Meta) or a facebook/vjepa2-vitl-fpc64-256 folder

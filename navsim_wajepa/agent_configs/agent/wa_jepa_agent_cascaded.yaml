@@ -4,5 +4,4 @@ defaults:
   - _self_
 
 config:
-  stage2_design: cascaded
-  future_objective: flow
+  stage2_design: cascaded       # future_objective stays flow (the default)

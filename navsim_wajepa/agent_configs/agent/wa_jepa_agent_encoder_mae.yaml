@@ -7,5 +7,4 @@ defaults:
 
 config:
   encoder_family: mae
-  stage1_checkpoint: null
-  encoder_checkpoint: ???
+  encoder_checkpoint: ???       # required; stage1_checkpoint stays null (the default)

@@ -8,5 +8,4 @@ defaults:
   - wa_jepa_agent
   - _self_
 
-config:
-  seed: 0
+config: {}                      # the episode's seed is config.seed (default 0): agent.config.seed=N

@@ -4,5 +4,4 @@ defaults:
   - _self_
 
 config:
-  stage2_design: joint
   future_objective: none

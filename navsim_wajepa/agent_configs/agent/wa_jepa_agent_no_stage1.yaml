@@ -4,5 +4,4 @@ defaults:
   - _self_
 
 config:
-  stage1_checkpoint: null
-  encoder_checkpoint: ???
+  encoder_checkpoint: ???       # required; stage1_checkpoint stays null (the default)

@@ -15,5 +15,6 @@ config:
   lr_predictor: 3.0e-4
   warmup_steps: 20
   total_steps: 2000
-  ema_momentum: 0.99
+  ema_momentum_start: 0.99
+  ema_momentum_end: 0.99
   autocast_dtype: null

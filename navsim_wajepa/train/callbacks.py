@@ -1,4 +1,5 @@
-"""Lightning callbacks returned by ``WAJEPAAgent.get_training_callbacks()``.
+"""Lightning callbacks shared by Stage 1 (``wajepa pretrain``) and Stage 2 (returned by
+``WAJEPAAgent.get_training_callbacks()``).
 
 NAVSIM's ``AgentLightningModule`` stores the agent as ``pl_module.agent`` and logs only the
 total loss, so the EMA update of the target encoder and the per-term losses live here.

@@ -30,16 +30,13 @@ from __future__ import annotations
 
 import os
 import pickle
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
-import torch
-
-from navsim_wajepa.data.cameras import CAMERA_ORDER, DEFAULT_IMAGE_SIZE, CameraImageError, load_camera_image
-from navsim_wajepa.devkit import (
+from . import (
     CAMERA_FIELD_NAMES,
     HAVE_NAVSIM,
+    MODEL_CAMERA_ORDER,
     AgentInput,
     Scene,
     SceneFilter,
@@ -55,9 +52,9 @@ __all__ = [
     "load_log",
     "split_windows",
     "OpenSceneLogs",
-    "ClipWindow",
-    "ClipIndex",
-    "ClipDataset",
+    "frame_token",
+    "require_frame_key",
+    "frame_camera_entry",
 ]
 
 PathLike = Union[str, Path]
@@ -81,7 +78,7 @@ class OpenSceneError(ValueError):
     """An OpenScene log is unreadable or lacks a key NAVSIM reads."""
 
 
-def default_sensor_config(camera_names: Sequence[str] = CAMERA_ORDER) -> SensorConfig:
+def default_sensor_config(camera_names: Sequence[str] = MODEL_CAMERA_ORDER) -> SensorConfig:
     """The model's cameras at every frame, nothing else (no lidar)."""
     config = SensorConfig.build_no_sensors()
     for name in camera_names:
@@ -119,14 +116,14 @@ def load_log(log_path: PathLike) -> List[FrameDict]:
     return frames
 
 
-def _frame_token(frame: FrameDict) -> str:
+def frame_token(frame: FrameDict) -> str:
     return str(frame.get("token", "<no token>"))
 
 
-def _require(frame: FrameDict, key: str, log_path: Path, frame_index: int) -> Any:
+def require_frame_key(frame: FrameDict, key: str, log_path: Path, frame_index: int) -> Any:
     if key not in frame:
         raise OpenSceneError(
-            f"OpenScene log {log_path}: frame {frame_index} (token {_frame_token(frame)}) has no key {key!r}"
+            f"OpenScene log {log_path}: frame {frame_index} (token {frame_token(frame)}) has no key {key!r}"
         )
     return frame[key]
 
@@ -136,13 +133,13 @@ def split_windows(frames: List[Any], num_frames: int, frame_interval: int) -> Li
     return [(start, frames[start:start + num_frames]) for start in range(0, len(frames), frame_interval)]
 
 
-def _camera_entry(frame: FrameDict, camera_name: str, log_path: Path, frame_index: int) -> Dict[str, Any]:
-    cams = _require(frame, "cams", log_path, frame_index)
+def frame_camera_entry(frame: FrameDict, camera_name: str, log_path: Path, frame_index: int) -> Dict[str, Any]:
+    cams = require_frame_key(frame, "cams", log_path, frame_index)
     for key, entry in cams.items():
         if key.lower() == camera_name:
             return entry
     raise OpenSceneError(
-        f"OpenScene log {log_path}: frame {frame_index} (token {_frame_token(frame)}) has no key "
+        f"OpenScene log {log_path}: frame {frame_index} (token {frame_token(frame)}) has no key "
         f"'cams'/{camera_name.upper()!r}"
     )
 
@@ -197,9 +194,9 @@ class OpenSceneLogs:
                     continue
                 current = window[history - 1]
                 current_index = start + history - 1
-                if scene_filter.has_route and len(_require(current, "roadblock_ids", log_path, current_index)) == 0:
+                if scene_filter.has_route and len(require_frame_key(current, "roadblock_ids", log_path, current_index)) == 0:
                     continue
-                token = _require(current, "token", log_path, current_index)
+                token = require_frame_key(current, "token", log_path, current_index)
                 if tokens is not None and token not in tokens:
                     continue
                 self._windows[token] = (log_path, start, window)
@@ -237,40 +234,40 @@ class OpenSceneLogs:
         for offset in range(num_frames):
             frame, frame_index = window[offset], start + offset
             for key in keys:
-                _require(frame, key, log_path, frame_index)
+                require_frame_key(frame, key, log_path, frame_index)
             if "anns" in keys:
                 anns = frame["anns"]
                 for key in ANNOTATION_KEYS:
                     if key not in anns:
                         raise OpenSceneError(
-                            f"OpenScene log {log_path}: frame {frame_index} (token {_frame_token(frame)}) has no key 'anns'/{key!r}"
+                            f"OpenScene log {log_path}: frame {frame_index} (token {frame_token(frame)}) has no key 'anns'/{key!r}"
                         )
             cams = frame["cams"]
             camera_keys = {key.lower(): key for key in cams}
             for name in CAMERA_FIELD_NAMES:
                 if name not in camera_keys:  # NAVSIM's Cameras.from_camera_dict needs all eight
                     raise OpenSceneError(
-                        f"OpenScene log {log_path}: frame {frame_index} (token {_frame_token(frame)}) has no key 'cams'/{name.upper()!r}"
+                        f"OpenScene log {log_path}: frame {frame_index} (token {frame_token(frame)}) has no key 'cams'/{name.upper()!r}"
                     )
             for sensor in self.sensor_config.get_sensors_at_iteration(offset):
                 if sensor == "lidar_pc":
                     if frame["lidar_path"] is None or not (self.sensor_blobs_path / frame["lidar_path"]).is_file():
                         raise FileNotFoundError(
                             f"lidar file {self.sensor_blobs_path / str(frame['lidar_path'])} of frame {frame_index} "
-                            f"(token {_frame_token(frame)}) in {log_path} not found"
+                            f"(token {frame_token(frame)}) in {log_path} not found"
                         )
                     continue
                 entry = cams[camera_keys[sensor]]
                 for key in CAMERA_ENTRY_KEYS:
                     if key not in entry:
                         raise OpenSceneError(
-                            f"OpenScene log {log_path}: frame {frame_index} (token {_frame_token(frame)}) has no key "
+                            f"OpenScene log {log_path}: frame {frame_index} (token {frame_token(frame)}) has no key "
                             f"'cams'/{camera_keys[sensor]!r}/{key!r}"
                         )
                 image_path = self.sensor_blobs_path / entry["data_path"]
                 if not image_path.is_file():
                     raise FileNotFoundError(
-                        f"camera image {image_path} ({sensor}, frame {frame_index}, token {_frame_token(frame)}) "
+                        f"camera image {image_path} ({sensor}, frame {frame_index}, token {frame_token(frame)}) "
                         f"of log {log_path} not found"
                     )
 
@@ -289,12 +286,12 @@ class OpenSceneLogs:
         log_path, start, window = self._entry(token)
         current_index = self.scene_filter.num_history_frames - 1
         for key in SCENE_CURRENT_FRAME_KEYS:
-            _require(window[current_index], key, log_path, start + current_index)
+            require_frame_key(window[current_index], key, log_path, start + current_index)
         self._check_frames(token, len(window), SCENE_FRAME_KEYS)
         for offset, frame in enumerate(window):
             if frame["lidar_path"] is None:  # NAVSIM's Scene does Path(lidar_path) without a None guard
                 raise OpenSceneError(
-                    f"OpenScene log {log_path}: frame {start + offset} (token {_frame_token(frame)}): key 'lidar_path' "
+                    f"OpenScene log {log_path}: frame {start + offset} (token {frame_token(frame)}): key 'lidar_path' "
                     "is None; a Scene needs a lidar_path string"
                 )
         return scene_from_scene_dict_list(
@@ -305,158 +302,3 @@ class OpenSceneLogs:
             sensor_config=self.sensor_config,
             build_map_api=self.build_map_api,
         )
-
-
-# ---------------------------------------------------------------------------------------------
-# Stage-1 video clips
-# ---------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class ClipWindow:
-    """One clip: ``image_paths[camera][frame]`` are absolute file paths, ``tokens[frame]`` frame tokens."""
-
-    log_name: str
-    start: int  # index of the clip's first frame in its log
-    tokens: Tuple[str, ...]
-    image_paths: Tuple[Tuple[str, ...], ...]
-
-
-class ClipIndex:
-    """Valid fixed-length multi-camera windows of every log of a split.
-
-    A window of ``num_history_frames + num_future_frames`` consecutive frames (starting every
-    ``window_stride`` frames) is valid when each timestamp step is in (0, ``max_frame_gap_s``] (2 Hz
-    logs step 0.5 s; a larger step is a recording gap) and, with ``skip_missing_images``, every image
-    of the chosen cameras exists on disk (navtrain's sensor download lacks many future frames).
-    Skipped windows are counted in ``skipped``. A log that cannot be read, or a frame without
-    ``token``, ``timestamp`` or the camera's ``data_path``, is an error naming file, token and key.
-
-    Logs are the ``*.pkl`` files of ``logs_path`` in sorted file-name order (``list_log_files``);
-    a log's name is its file name without ``.pkl``. ``log_names`` (None = all) keeps only the logs
-    so named, before any of them is read or an image checked; names without a file are ignored,
-    as in NAVSIM's ``SceneFilter.log_names``.
-    """
-
-    def __init__(
-        self,
-        logs_path: PathLike,
-        sensor_blobs_path: PathLike,
-        num_history_frames: int = 4,
-        num_future_frames: int = 8,
-        camera_names: Sequence[str] = CAMERA_ORDER,
-        window_stride: int = 1,
-        max_frame_gap_s: float = 0.75,
-        skip_missing_images: bool = True,
-        log_names: Optional[Sequence[str]] = None,
-    ):
-        if num_history_frames < 1 or num_future_frames < 0 or window_stride < 1:
-            raise ValueError(
-                "ClipIndex needs num_history_frames >= 1, num_future_frames >= 0, window_stride >= 1; got "
-                f"{num_history_frames}, {num_future_frames}, {window_stride}"
-            )
-        if not camera_names:
-            raise ValueError("ClipIndex needs at least one camera")
-        if isinstance(log_names, str):
-            raise TypeError(f"ClipIndex log_names must be a sequence of log names, not the string {log_names!r}")
-        wanted = set(log_names) if log_names is not None else None
-        self.sensor_blobs_path = Path(sensor_blobs_path)
-        self.num_history_frames = int(num_history_frames)
-        self.num_future_frames = int(num_future_frames)
-        self.camera_names = tuple(name.lower() for name in camera_names)
-        self.window_stride = int(window_stride)
-        self.max_frame_gap_us = int(round(max_frame_gap_s * 1e6))
-        self.skip_missing_images = bool(skip_missing_images)
-        self.windows: List[ClipWindow] = []
-        self.windows_per_log: Dict[str, List[int]] = {}  # log name -> start frame indices of its valid windows
-        self.skipped: Dict[str, int] = {"frame_gap": 0, "missing_image": 0}
-        for log_path in list_log_files(logs_path):
-            if wanted is None or log_path.stem in wanted:
-                self._index_log(log_path)
-
-    @classmethod
-    def from_data_root(cls, data_root: PathLike, split: str, **kwargs: Any) -> ClipIndex:
-        data_root = Path(data_root)
-        return cls(data_root / "navsim_logs" / split, data_root / "sensor_blobs" / split, **kwargs)
-
-    @property
-    def num_frames(self) -> int:
-        return self.num_history_frames + self.num_future_frames
-
-    def _index_log(self, log_path: Path) -> None:
-        frames = load_log(log_path)
-        tokens = [str(_require(frame, "token", log_path, i)) for i, frame in enumerate(frames)]
-        timestamps = [int(_require(frame, "timestamp", log_path, i)) for i, frame in enumerate(frames)]
-        paths = [
-            tuple(
-                str(self.sensor_blobs_path / self._data_path(frame, name, log_path, i)) for name in self.camera_names
-            )
-            for i, frame in enumerate(frames)
-        ]
-        present = [all(Path(p).is_file() for p in frame_paths) for frame_paths in paths] if self.skip_missing_images else None
-        starts = self.windows_per_log.setdefault(log_path.stem, [])
-        for start in range(0, len(frames) - self.num_frames + 1, self.window_stride):
-            stop = start + self.num_frames
-            steps = [timestamps[i + 1] - timestamps[i] for i in range(start, stop - 1)]
-            if any(step <= 0 or step > self.max_frame_gap_us for step in steps):
-                self.skipped["frame_gap"] += 1
-                continue
-            if present is not None and not all(present[start:stop]):
-                self.skipped["missing_image"] += 1
-                continue
-            starts.append(start)
-            self.windows.append(
-                ClipWindow(
-                    log_name=log_path.stem,
-                    start=start,
-                    tokens=tuple(tokens[start:stop]),
-                    image_paths=tuple(
-                        tuple(paths[i][view] for i in range(start, stop)) for view in range(len(self.camera_names))
-                    ),
-                )
-            )
-
-    @staticmethod
-    def _data_path(frame: FrameDict, camera_name: str, log_path: Path, frame_index: int) -> str:
-        entry = _camera_entry(frame, camera_name, log_path, frame_index)
-        if "data_path" not in entry:
-            raise OpenSceneError(
-                f"OpenScene log {log_path}: frame {frame_index} (token {_frame_token(frame)}) has no key "
-                f"'cams'/{camera_name.upper()!r}/'data_path'"
-            )
-        return entry["data_path"]
-
-    def __len__(self) -> int:
-        return len(self.windows)
-
-    def __getitem__(self, index: int) -> ClipWindow:
-        return self.windows[index]
-
-
-class ClipDataset(torch.utils.data.Dataset):
-    """uint8 clips ``[C, H+K, 3, h, w]`` (cameras in the index's order, frames oldest first)."""
-
-    def __init__(self, index: ClipIndex, image_size: Sequence[int] = DEFAULT_IMAGE_SIZE):
-        self.index = index
-        self.image_size = (int(image_size[0]), int(image_size[1]))
-
-    def __len__(self) -> int:
-        return len(self.index)
-
-    def __getitem__(self, item: int) -> torch.Tensor:
-        window = self.index[item]
-        height, width = self.image_size
-        clip = torch.empty((len(window.image_paths), len(window.tokens), 3, height, width), dtype=torch.uint8)
-        for view, camera_paths in enumerate(window.image_paths):
-            for frame, path in enumerate(camera_paths):
-                where = (
-                    f"{self.index.camera_names[view]}, frame token {window.tokens[frame]}, "
-                    f"log {window.log_name}"
-                )
-                try:
-                    clip[view, frame] = load_camera_image(path, self.image_size)
-                except FileNotFoundError:
-                    raise FileNotFoundError(f"camera image {path} not found ({where})") from None
-                except CameraImageError as error:
-                    raise CameraImageError(f"{error} ({where})") from error
-        return clip

@@ -23,8 +23,7 @@ from torch import Tensor
 from torch.utils.data import Dataset
 from tqdm.auto import tqdm
 
-from ..data.cameras import CameraImageError
-from ..fileio import atomic_path
+from ..fileio import CameraImageError, atomic_path
 
 FeatureTarget = Tuple[Dict[str, Tensor], Dict[str, Tensor]]
 

@@ -1,0 +1,176 @@
+"""The one boundary to the NAVSIM and nuPlan devkits.
+
+This package's ``__init__`` is the only module that imports ``navsim`` or ``nuplan`` (a test
+scans the package to keep it so). When both devkits import, the real classes are re-exported from
+their module paths at NAVSIM commit 359c7f7 (v2) or branch ``v1.1`` / nuplan-devkit v1.2:
+
+- ``navsim.agents.abstract_agent``: ``AbstractAgent``
+- ``navsim.planning.training.abstract_feature_target_builder``: ``AbstractFeatureBuilder``,
+  ``AbstractTargetBuilder``
+- ``navsim.common.dataclasses``: ``AgentInput``, ``EgoStatus``, ``Camera``, ``Cameras``, ``Lidar``,
+  ``Annotations``, ``Frame``, ``Scene``, ``SceneMetadata``, ``SceneFilter``, ``SensorConfig``,
+  ``Trajectory``, ``NAVSIM_INTERVAL_LENGTH``
+- ``nuplan.planning.simulation.trajectory.trajectory_sampling``: ``TrajectorySampling``
+
+Otherwise the same names come from ``devkit.standins`` (imported only then). ``HAVE_NAVSIM``
+says which set is in use and ``NAVSIM_VERSION`` which devkit ("1.1.0", "2.x", or None for the
+stand-ins). Setting ``NAVSIM_WAJEPA_FORCE_STANDINS=1`` selects the stand-ins even where the
+devkit is installed (used to test the agent both ways in one environment).
+
+Beside them live our equivalents of the two NAVSIM pieces the package needs without the devkit:
+``devkit.scene_loading`` (reading OpenScene logs into scenes, as NAVSIM's ``SceneLoader``) and
+``devkit.training`` (NAVSIM's Lightning module, feature cache and ``run_training`` loop). Both use
+whichever classes this module exports.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Dict, List, Optional
+
+from .constants import CAMERA_FIELD_NAMES, MODEL_CAMERA_ORDER
+
+__all__ = [
+    "HAVE_NAVSIM",
+    "NAVSIM_VERSION",
+    "agent_init_takes_trajectory_sampling",
+    "NAVSIM_INTERVAL_LENGTH",
+    "AbstractAgent",
+    "AbstractFeatureBuilder",
+    "AbstractTargetBuilder",
+    "AgentInput",
+    "EgoStatus",
+    "Camera",
+    "Cameras",
+    "Lidar",
+    "Annotations",
+    "Frame",
+    "Scene",
+    "SceneMetadata",
+    "SceneFilter",
+    "SensorConfig",
+    "Trajectory",
+    "TrajectorySampling",
+    "CAMERA_FIELD_NAMES",
+    "MODEL_CAMERA_ORDER",
+    "scene_from_scene_dict_list",
+    "SceneLoader",
+]
+
+_FORCE_STANDINS = os.environ.get("NAVSIM_WAJEPA_FORCE_STANDINS", "0").lower() in ("1", "true", "yes")
+
+HAVE_NAVSIM = False
+if not _FORCE_STANDINS:
+    try:
+        from navsim.agents.abstract_agent import AbstractAgent
+        from navsim.common.dataclasses import (
+            NAVSIM_INTERVAL_LENGTH,
+            AgentInput,
+            Annotations,
+            Camera,
+            Cameras,
+            EgoStatus,
+            Frame,
+            Lidar,
+            Scene,
+            SceneFilter,
+            SceneMetadata,
+            SensorConfig,
+            Trajectory,
+        )
+        from navsim.planning.training.abstract_feature_target_builder import (
+            AbstractFeatureBuilder,
+            AbstractTargetBuilder,
+        )
+        from nuplan.planning.simulation.trajectory.trajectory_sampling import TrajectorySampling
+
+        HAVE_NAVSIM = True
+    except ImportError:
+        # Neither devkit is on PyPI (and PyPI's unrelated "navsim" package fails these imports).
+        HAVE_NAVSIM = False
+
+if not HAVE_NAVSIM:
+    from .standins import (  # noqa: F811
+        NAVSIM_INTERVAL_LENGTH,
+        AbstractAgent,
+        AbstractFeatureBuilder,
+        AbstractTargetBuilder,
+        AgentInput,
+        Annotations,
+        Camera,
+        Cameras,
+        EgoStatus,
+        Frame,
+        Lidar,
+        Scene,
+        SceneFilter,
+        SceneMetadata,
+        SensorConfig,
+        Trajectory,
+        TrajectorySampling,
+    )
+
+
+def _navsim_version() -> Optional[str]:
+    """The installed NAVSIM devkit's version ("1.1.0" for v1.1, "2.x" for v2), None with the stand-ins."""
+    if not HAVE_NAVSIM:
+        return None
+    try:
+        from importlib.metadata import version
+
+        return version("navsim")
+    except Exception:  # a source checkout on PYTHONPATH without metadata: tell v1 from v2 by its API
+        return "2" if agent_init_takes_trajectory_sampling() else "1.1"
+
+
+def agent_init_takes_trajectory_sampling() -> bool:
+    """NAVSIM v2's ``AbstractAgent.__init__(trajectory_sampling, requires_scene)``; v1.1's takes only
+    ``requires_scene`` (the agent then keeps ``_trajectory_sampling`` itself)."""
+    import inspect
+
+    return "trajectory_sampling" in inspect.signature(AbstractAgent.__init__).parameters
+
+
+NAVSIM_VERSION: Optional[str] = _navsim_version()
+
+# NAVSIM's split loader, for scoring only; it has no stand-in (reading real splits needs NAVSIM's
+# metric-cache and map modules, which its import pulls in).
+SceneLoader: Any = None
+if HAVE_NAVSIM:
+    try:
+        from navsim.common.dataloader import SceneLoader  # noqa: F811
+    except ImportError:
+        SceneLoader = None
+
+
+def scene_from_scene_dict_list(
+    scene_dict_list: List[Dict],
+    sensor_blobs_path: Path,
+    num_history_frames: int,
+    num_future_frames: int,
+    sensor_config: SensorConfig,
+    build_map_api: bool = True,
+) -> Scene:
+    """``Scene.from_scene_dict_list``, optionally without building the nuPlan map.
+
+    With the real devkit and ``build_map_api=False``, the real classmethod runs through a private
+    subclass whose ``_build_map_api`` returns None; NAVSIM's method constructs ``Scene(...)`` by name,
+    so the result is a real ``Scene`` with ``map_api=None`` and no global state is patched. Target
+    builders that read ``scene.map_api`` then cannot be used. With the stand-ins the map is always None.
+    """
+    if not build_map_api and HAVE_NAVSIM:
+        return _SceneWithoutMap.from_scene_dict_list(
+            scene_dict_list, sensor_blobs_path, num_history_frames, num_future_frames, sensor_config
+        )
+    return Scene.from_scene_dict_list(
+        scene_dict_list, sensor_blobs_path, num_history_frames, num_future_frames, sensor_config
+    )
+
+
+class _SceneWithoutMap(Scene):
+    """Used only as the ``cls`` of ``Scene.from_scene_dict_list``; never instantiated."""
+
+    @classmethod
+    def _build_map_api(cls, map_name: str) -> Any:
+        return None
