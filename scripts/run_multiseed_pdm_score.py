@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import sys
 
-from navsim_wajepa.eval.multiseed import score_cli
+from navsim_wajepa.scoring.cli import score_cli
 
 if __name__ == "__main__":
     sys.exit(score_cli(sys.argv[1:]))

@@ -12,16 +12,14 @@ import pandas as pd
 import pytest
 from scipy import stats as scipy_stats
 
-from navsim_wajepa.eval.stats import (
+from navsim_wajepa.eval.stats import format_table, seed_statistics, t_confidence_interval
+from navsim_wajepa.scoring.score_csv import (
     V1_SUB_METRICS,
     V2_SUB_METRICS,
     ScoreCSVError,
-    format_table,
     read_score_csv,
-    seed_statistics,
     stats_cli,
     summarize_score_csvs,
-    t_confidence_interval,
 )
 
 TOKENS = ["4a919f7ea2f65200", "d715fbc6ea0551f8", "0e55c21e09e86d8b"]

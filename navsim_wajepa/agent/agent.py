@@ -74,6 +74,11 @@ class WAJEPAAgent(AbstractAgent):
             self._initialise_weights()
 
     # ------------------------------------------------------------------ NAVSIM interface
+    @property
+    def trajectory_sampling(self) -> TrajectorySampling:
+        """The poses the agent plans (NAVSIM keeps them as ``_trajectory_sampling``; v1.1 and v2 alike)."""
+        return self._trajectory_sampling
+
     def name(self) -> str:
         return "wa_jepa_agent"
 

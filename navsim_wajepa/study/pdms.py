@@ -4,7 +4,7 @@ scorer (needs the NAVSIM devkit; ``wajepa study --pdms``).
 Every planner's trajectories are the ones the open-loop evaluation sampled (the same agents, the same
 seeds). Each (planner, training seed, sampling seed) becomes a NAVSIM submission pickle that NAVSIM's
 ``run_pdm_score_one_stage.py`` scores through the replay agent of ``wajepa score``
-(``eval.multiseed.PrecomputedTrajectoryAgent``): NAVSIM does the scene selection, the PDM
+(``scoring.replay.PrecomputedTrajectoryAgent``): NAVSIM does the scene selection, the PDM
 simulation and the scoring; nothing here re-implements a metric. A planner's PDMS is the mean over
 its sampling seeds, with the 95% t-interval over training seeds; per-situation PDMS comes from
 NAVSIM's per-token rows.
@@ -21,15 +21,10 @@ import numpy as np
 import pandas as pd
 
 from ..devkit import Trajectory, TrajectorySampling
-from ..eval.multiseed import (
-    NAVSIM_MAIN_MODULES,
-    build_submission,
-    find_seed_csv,
-    run_navsim_main,
-    scoring_overrides,
-    write_submission,
-)
 from ..eval.stats import seed_statistics
+from ..scoring.navsim_runner import NAVSIM_MAIN_MODULES, run_navsim_main, scoring_overrides
+from ..scoring.plan import find_seed_csv
+from ..scoring.submission import build_submission, write_submission
 from ..world import VISION_SITUATIONS
 from .metrics import group_masks
 from .protocol import planner

@@ -1,4 +1,4 @@
-"""Multi-seed scoring plumbing (eval/multiseed.py) without the NAVSIM devkit.
+"""Multi-seed scoring plumbing (navsim_wajepa/scoring/) without the NAVSIM devkit.
 
 NAVSIM's own scoring is exercised end to end only where the devkit is installed (docs/scoring.md);
 here: the submission pickles, batching over seeds, resumability, overrides and the no-devkit error.
@@ -18,28 +18,53 @@ import torch
 
 from navsim_wajepa import devkit
 from navsim_wajepa.devkit import Trajectory, TrajectorySampling
-from navsim_wajepa.eval import multiseed
-from navsim_wajepa.eval.multiseed import (
-    SUBMISSION_FILE,
-    SUBMISSION_KEYS,
-    PrecomputedTrajectoryAgent,
-    SceneFeatureDataset,
+from navsim_wajepa.scoring.cli import (
+    parse_score_args,
+    parse_seeds,
+    score_cli,
+)
+from navsim_wajepa.scoring.errors import (
     ScoringError,
-    build_submission,
+)
+from navsim_wajepa.scoring.identity import (
+    check_identity,
+    check_scored_tokens,
+    run_identity,
+    split_token_count,
+)
+from navsim_wajepa.scoring.navsim_runner import (
+    append_failed_rows,
+    check_metric_cache,
+    die_with_parent,
+    metric_cache_tokens,
+    scoring_overrides,
+    without_failed_tokens_overrides,
+)
+from navsim_wajepa.scoring.plan import (
+    SPLIT_TOKENS_FILE,
+    SUBMISSION_FILE,
     execute_plan,
     find_seed_csv,
-    load_partial,
     plan_seeds,
-    read_submission,
+    seed_dir,
+    write_seed_metadata,
+    write_summary,
+)
+from navsim_wajepa.scoring.replay import (
+    PrecomputedTrajectoryAgent,
+)
+from navsim_wajepa.scoring.sampling import (
+    SplitFeatureDataset,
+    load_partial,
     sample_seed_trajectories,
     save_partial,
-    score_cli,
-    scoring_overrides,
-    seed_dir,
     seed_submissions,
-    write_seed_metadata,
+)
+from navsim_wajepa.scoring.submission import (
+    SUBMISSION_KEYS,
+    build_submission,
+    read_submission,
     write_submission,
-    write_summary,
 )
 
 SAMPLING = TrajectorySampling(time_horizon=4, interval_length=0.5)
@@ -68,7 +93,7 @@ class FakeSeededAgent:
     seed alone, so a seed's sample must not depend on the batch it is in; records call sizes."""
 
     def __init__(self):
-        self._trajectory_sampling = SAMPLING
+        self.trajectory_sampling = SAMPLING  # the public attribute WAJEPAAgent has
         self.calls: List[tuple] = []
 
     def get_feature_builders(self):
@@ -101,7 +126,7 @@ def test_per_seed_submission_pickles_have_navsim_submission_structure(tmp_path):
     tokens = _tokens(5)
     first, second = tokens[:3], ["a" * 17, "b" * 17]
     agent = FakeSeededAgent()
-    dataset = SceneFeatureDataset(first + second, FakeInputLoader(first + second), agent.get_feature_builders())
+    dataset = SplitFeatureDataset(first + second, FakeInputLoader(first + second), agent.get_feature_builders())
     poses, failures = sample_seed_trajectories(agent, dataset, [0, 3, 7], batch_size=2, progress=False)
     assert failures == {}
     submissions = seed_submissions(poses, [0, 3, 7], first, second, SAMPLING)
@@ -164,7 +189,7 @@ def test_batched_seeds_give_the_same_trajectories_as_seed_by_seed_and_scene_by_s
     tokens = _tokens(7)
     seeds = [0, 1, 2, 5, 9]
     agent = FakeSeededAgent()
-    dataset = SceneFeatureDataset(tokens, FakeInputLoader(tokens), agent.get_feature_builders())
+    dataset = SplitFeatureDataset(tokens, FakeInputLoader(tokens), agent.get_feature_builders())
     batched, _ = sample_seed_trajectories(agent, dataset, seeds, batch_size=3, progress=False)
     # all seeds in one call per batch of scenes: ceil(7 / 3) = 3 calls of sizes 3, 3, 1
     assert agent.calls == [(3, tuple(seeds)), (3, tuple(seeds)), (1, tuple(seeds))]
@@ -180,7 +205,7 @@ def test_batched_seeds_give_the_same_trajectories_as_seed_by_seed_and_scene_by_s
 def test_failing_token_is_left_out_and_reported_and_done_tokens_are_not_recomputed():
     tokens = _tokens(5)
     agent = FakeSeededAgent()
-    dataset = SceneFeatureDataset(tokens, FakeInputLoader(tokens, broken=[tokens[2]]), agent.get_feature_builders())
+    dataset = SplitFeatureDataset(tokens, FakeInputLoader(tokens, broken=[tokens[2]]), agent.get_feature_builders())
     done = {tokens[0]: np.zeros((2, 8, 3), np.float32)}
     poses, failures = sample_seed_trajectories(agent, dataset, [4, 6], batch_size=2, progress=False, done=done)
     assert sorted(poses) == sorted(set(tokens) - {tokens[2]})
@@ -197,7 +222,7 @@ def test_wrong_output_shape_of_the_agent_is_an_error_naming_the_expected_shape()
             return torch.zeros(features["x"].shape[0], 8, 3)
 
     tokens = _tokens(2)
-    dataset = SceneFeatureDataset(tokens, FakeInputLoader(tokens), [FakeBuilder()])
+    dataset = SplitFeatureDataset(tokens, FakeInputLoader(tokens), [FakeBuilder()])
     with pytest.raises(ScoringError, match=r"\[B, S, num_poses, 3\] = \(2, 1, 8, 3\)"):
         sample_seed_trajectories(BadAgent(), dataset, [0], batch_size=2, progress=False)
 
@@ -279,7 +304,7 @@ def test_a_csv_cut_short_does_not_count_as_scored_and_is_scored_again(tmp_path):
 
 
 def test_the_same_seed_twice_is_an_error_naming_both_files(tmp_path):
-    from navsim_wajepa.eval.stats import ScoreCSVError, summarize_score_csvs
+    from navsim_wajepa.scoring.score_csv import ScoreCSVError, summarize_score_csvs
 
     tokens = _tokens(3)
     a = _write_one_stage_csv(tmp_path / "seed_1" / "a.csv", tokens, 0.8)
@@ -300,50 +325,50 @@ def _identity(tmp_path, checkpoint_bytes: bytes, **agent):
     checkpoint = tmp_path / "agent.ckpt"
     checkpoint.write_bytes(checkpoint_bytes)
     cfg = OmegaConf.create({"agent": {"checkpoint_path": str(checkpoint), "config": dict(agent)}})
-    return multiseed.run_identity(cfg, ["train_test_split=navtest"], "navtest", "one-stage", None, "359c7f7")
+    return run_identity(cfg, ["train_test_split=navtest"], "navtest", "one-stage", None, "359c7f7")
 
 
 def test_results_of_another_checkpoint_are_an_error_naming_what_changed_unless_overwrite_or_resume(tmp_path):
     out = tmp_path / "score"
     out.mkdir()
     first = _identity(tmp_path, b"weights v1", num_sampling_steps=4)
-    assert multiseed.check_identity(out, first, overwrite=False, resume=False) == []
+    assert check_identity(out, first, overwrite=False, resume=False) == []
     _write_one_stage_csv(seed_dir(out, 0) / "2025.01.01.00.00.00.csv", _tokens(2), 0.8)
-    assert multiseed.check_identity(out, first, overwrite=False, resume=False) == []  # same run: resumes
+    assert check_identity(out, first, overwrite=False, resume=False) == []  # same run: resumes
     retrained = _identity(tmp_path, b"weights v2", num_sampling_steps=4)  # same path, new content
     with pytest.raises(ScoringError, match="checkpoint:.*--overwrite.*--resume"):
-        multiseed.check_identity(out, retrained, overwrite=False, resume=False)
+        check_identity(out, retrained, overwrite=False, resume=False)
     other_config = _identity(tmp_path, b"weights v1", num_sampling_steps=8)
     with pytest.raises(ScoringError, match="agent:"):
-        multiseed.check_identity(out, other_config, overwrite=False, resume=False)
-    kept = multiseed.check_identity(out, retrained, overwrite=False, resume=True)
+        check_identity(out, other_config, overwrite=False, resume=False)
+    kept = check_identity(out, retrained, overwrite=False, resume=True)
     assert kept and kept[0].startswith("checkpoint") and seed_dir(out, 0).is_dir()
-    assert multiseed.check_identity(out, first, overwrite=True, resume=False) == [] and not seed_dir(out, 0).exists()
+    assert check_identity(out, first, overwrite=True, resume=False) == [] and not seed_dir(out, 0).exists()
 
 
 def test_a_metric_cache_missing_tokens_is_an_error_and_the_summary_counts_the_scored_tokens(tmp_path):
     tokens = _tokens(11)
-    (tmp_path / multiseed.SPLIT_TOKENS_FILE).write_text(json.dumps({"split": "navtest", "stage_one": tokens, "stage_two": []}))
+    (tmp_path / SPLIT_TOKENS_FILE).write_text(json.dumps({"split": "navtest", "stage_one": tokens, "stage_two": []}))
     csv = _write_one_stage_csv(seed_dir(tmp_path, 0) / "2025.01.01.00.00.00.csv", tokens[:6], 0.5)
     with pytest.raises(ScoringError, match="scored 6 of the split's 11 tokens.*--allow-missing-tokens"):
-        multiseed.check_scored_tokens(tmp_path, [csv], allow_missing=False)
-    assert multiseed.check_scored_tokens(tmp_path, [csv], allow_missing=True) == 11
-    write_seed_metadata(csv, {"seed": 0, "split_tokens": multiseed.split_token_count(tmp_path)})
+        check_scored_tokens(tmp_path, [csv], allow_missing=False)
+    assert check_scored_tokens(tmp_path, [csv], allow_missing=True) == 11
+    write_seed_metadata(csv, {"seed": 0, "split_tokens": split_token_count(tmp_path)})
     assert "6 scored tokens of the split's 11" in write_summary(tmp_path, [csv])
 
 
 def test_tokens_that_failed_to_load_are_left_out_of_navsims_run_and_recorded_as_invalid(tmp_path):
     from omegaconf import OmegaConf
 
-    from navsim_wajepa.eval.stats import read_score_csv
+    from navsim_wajepa.scoring.score_csv import read_score_csv
 
     tokens = _tokens(5)
-    (tmp_path / multiseed.SPLIT_TOKENS_FILE).write_text(json.dumps({"split": "navtest", "stage_one": tokens, "stage_two": []}))
+    (tmp_path / SPLIT_TOKENS_FILE).write_text(json.dumps({"split": "navtest", "stage_one": tokens, "stage_two": []}))
     cfg = OmegaConf.create({"train_test_split": {"data_split": "test", "scene_filter": {
         "_target_": "navsim.common.dataclasses.SceneFilter", "tokens": None, "log_names": ["log_a"]}}})
     user = ["train_test_split=navtest", "hydra.searchpath=[pkg://navsim.planning.script.config.common,file:///my/configs]",
             "metric_cache_path=/cache"]
-    overrides = multiseed.without_failed_tokens_overrides(cfg, user, tmp_path, failed=[tokens[1]])
+    overrides = without_failed_tokens_overrides(cfg, user, tmp_path, failed=[tokens[1]])
     assert "metric_cache_path=/cache" in overrides and "train_test_split=wajepa_scored_navtest" in overrides
     searchpath = next(o for o in overrides if o.startswith("hydra.searchpath="))
     assert "file:///my/configs" in searchpath and f"file://{(tmp_path / 'navsim_config').resolve()}" in searchpath
@@ -352,10 +377,10 @@ def test_tokens_that_failed_to_load_are_left_out_of_navsims_run_and_recorded_as_
     assert written.scene_filter.log_names == ["log_a"] and written.data_split == "test"
     # NAVSIM scored the other four; the failed one is added back as an invalid row
     csv = _write_one_stage_csv(seed_dir(tmp_path, 0) / "2025.01.01.00.00.00.csv", [t for t in tokens if t != tokens[1]], 0.8)
-    assert multiseed.append_failed_rows(csv, [tokens[1]]) == 1
+    assert append_failed_rows(csv, [tokens[1]]) == 1
     scored = read_score_csv(str(csv))
     assert scored.tokens == set(tokens) and scored.num_failed == 1 and scored.values["score"] == pytest.approx(0.8)
-    assert multiseed.append_failed_rows(csv, [tokens[1]]) == 0  # idempotent
+    assert append_failed_rows(csv, [tokens[1]]) == 0  # idempotent
 
 
 def test_a_metric_cache_of_another_split_is_named_as_such(tmp_path):
@@ -363,18 +388,18 @@ def test_a_metric_cache_of_another_split_is_named_as_such(tmp_path):
     (cache / "metadata").mkdir(parents=True)
     (cache / "metadata" / "cache.csv").write_text("file_name\n" + "".join(
         f"{cache}/log_x/unknown/{t}/metric_cache.pkl\n" for t in _tokens(3)))
-    assert multiseed.metric_cache_tokens(str(cache)) == set(_tokens(3))
+    assert metric_cache_tokens(str(cache)) == set(_tokens(3))
     with pytest.raises(ScoringError, match="none of them among split navtest's 2: it was built for another split"):
-        multiseed._check_metric_cache(str(cache), "navtest", ["ffffffffffffffff", "eeeeeeeeeeeeeeee"])
-    multiseed._check_metric_cache(str(cache), "navtest", _tokens(2))  # overlapping: fine
+        check_metric_cache(str(cache), "navtest", ["ffffffffffffffff", "eeeeeeeeeeeeeeee"])
+    check_metric_cache(str(cache), "navtest", _tokens(2))  # overlapping: fine
 
 
 def test_seed_ranges_written_high_to_low_are_named_empty():
     import argparse
 
     with pytest.raises(argparse.ArgumentTypeError, match="the range '3-1' is empty"):
-        multiseed.parse_seeds("3-1")
-    assert multiseed.parse_seeds("0-2,5") == [0, 1, 2, 5]
+        parse_seeds("3-1")
+    assert parse_seeds("0-2,5") == [0, 1, 2, 5]
 
 
 def test_navsim_child_is_asked_to_die_with_its_parent(tmp_path):
@@ -386,7 +411,7 @@ def test_navsim_child_is_asked_to_die_with_its_parent(tmp_path):
     # a child that prints its parent-death signal (prctl PR_GET_PDEATHSIG = 2)
     probe = ("import ctypes,signal;v=ctypes.c_int();ctypes.CDLL(None).prctl(2,ctypes.byref(v),0,0,0);"
              "print(v.value)")
-    out = subprocess.run([sys.executable, "-c", probe], preexec_fn=multiseed._die_with_parent,
+    out = subprocess.run([sys.executable, "-c", probe], preexec_fn=die_with_parent,
                          capture_output=True, text=True, check=True).stdout
     import signal
 
@@ -427,7 +452,7 @@ def test_scoring_overrides_drop_the_users_agent_and_serve_the_seeds_pickle(tmp_p
     assert not any("wa_jepa_agent" in o or "checkpoint_path" in o or "config.seed" in o for o in overrides)
     for kept in ("train_test_split=navhard_two_stage", "worker=single_machine_thread_pool", "metric_cache_path=/cache"):
         assert kept in overrides
-    assert "agent._target_=navsim_wajepa.eval.multiseed.PrecomputedTrajectoryAgent" in overrides
+    assert "agent._target_=navsim_wajepa.scoring.replay.PrecomputedTrajectoryAgent" in overrides
     assert f"+agent.submission_path='{(tmp_path / 'seed_4' / SUBMISSION_FILE).resolve()}'" in overrides
     assert f"output_dir='{(tmp_path / 'seed_4').resolve()}'" in overrides
     assert "experiment_name=wajepa_multiseed" in overrides
@@ -449,11 +474,24 @@ def test_without_the_devkit_score_fails_with_install_instructions(tmp_path, caps
 
 def test_cli_rejects_arguments_that_are_neither_options_nor_overrides(tmp_path):
     with pytest.raises(SystemExit):
-        multiseed.parse_score_args(["--out", str(tmp_path), "navtest"])
-    args, overrides = multiseed.parse_score_args(["--out", str(tmp_path), "--seeds", "0-2,7", "train_test_split=navtest"])
+        parse_score_args(["--out", str(tmp_path), "navtest"])
+    args, overrides = parse_score_args(["--out", str(tmp_path), "--seeds", "0-2,7", "train_test_split=navtest"])
     assert args.seeds == [0, 1, 2, 7] and overrides == ["train_test_split=navtest"]
     with pytest.raises(SystemExit):
-        multiseed.parse_score_args(["--out", str(tmp_path), "--seeds", "1,1"])
+        parse_score_args(["--out", str(tmp_path), "--seeds", "1,1"])
+
+
+def test_cli_options_become_typed_options_for_the_library(tmp_path):
+    from navsim_wajepa.scoring.cli import ScoreOptions
+
+    args, _ = parse_score_args(["--out", str(tmp_path), "--seeds", "3,4", "--batch-size", "2", "--device", "cpu",
+                                "--loader-workers", "0", "--no-progress", "--team-name", "t", "--resume",
+                                "train_test_split=navtest"])
+    options = ScoreOptions.from_args(args)
+    assert options.out == tmp_path and options.seeds == [3, 4] and options.resume and not options.overwrite
+    sampling = options.sampling
+    assert (sampling.batch_size, sampling.device, sampling.loader_workers, sampling.progress) == (2, "cpu", 0, False)
+    assert sampling.team.team_name == "t" and sampling.save_every == 25
 
 
 def test_real_tiny_agent_batched_seeds_match_seed_by_seed_through_the_sampling_pass():
@@ -477,7 +515,7 @@ def test_real_tiny_agent_batched_seeds_match_seed_by_seed_through_the_sampling_p
             }
 
     tokens = _tokens(3)
-    dataset = SceneFeatureDataset(tokens, FakeInputLoader(tokens), [RandomSceneBuilder()])
+    dataset = SplitFeatureDataset(tokens, FakeInputLoader(tokens), [RandomSceneBuilder()])
     seeds = [0, 4, 9]
     batched, _ = sample_seed_trajectories(agent, dataset, seeds, batch_size=2, progress=False)
     for j, seed in enumerate(seeds):
