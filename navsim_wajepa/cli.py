@@ -22,7 +22,7 @@ COMMANDS: Dict[str, Tuple[str, str]] = {
     "study": ("navsim_wajepa.study.main:study_cli", "does it learn from its cameras? the toy-scale study of the paper's claims"),
     "hugsim-stats": ("navsim_wajepa.closed_loop.hugsim_stats:hugsim_stats_cli", "HD-Score tables of HUGSIM closed-loop results"),
     "profile": ("navsim_wajepa.eval.profile:profile_cli", "FLOPs, memory, time and GPU-hour projections of an agent config"),
-    "navsim-searchpath": ("navsim_wajepa.agent_configs.searchpath:searchpath_cli", "print the hydra.searchpath override for NAVSIM"),
+    "navsim-searchpath": ("navsim_wajepa.searchpath:searchpath_cli", "print the hydra.searchpath override for NAVSIM"),
 }
 
 

@@ -3,7 +3,7 @@
 # (POSIX sh syntax, so zsh, bash and sh all run it). Point HUGSIM's base config at it
 # (configs/sim/*_base.yaml: ltf_path or a new entry) and configure it with environment variables:
 #   WAJEPA_CHECKPOINT    Stage-2 checkpoint (required)
-#   WAJEPA_AGENT_CONFIG  agent config name, default wa_jepa_agent_hugsim (navsim_wajepa/agent_configs/agent/)
+#   WAJEPA_AGENT_CONFIG  agent config name, default wa_jepa_agent_hugsim (agent_configs/agent/ in the repository)
 #   WAJEPA_COMMAND       ground_truth (HUGSIM's command, the paper's protocol) or straight (LTF/DrivoR clients)
 #   WAJEPA_SEED          sampling seed of step 0 (step k uses seed + k), default 0
 #   WAJEPA_PYTHON        the Python of the environment with navsim_wajepa installed, default python

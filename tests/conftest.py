@@ -1,6 +1,6 @@
 """Shared fixtures: the tiny agent configuration every test builds on.
 
-The tiny preset has one definition, ``navsim_wajepa/agent_configs/agent/wa_jepa_agent_tiny.yaml``
+The tiny preset has one definition, ``agent_configs/agent/wa_jepa_agent_tiny.yaml``
 (read by ``navsim_wajepa.agent.config.tiny_agent_config``). Tests shrink it further, once here,
 so that a training step takes milliseconds: 32x64 images, a predictor of width 32, a short
 warm-up and fast learning rates.

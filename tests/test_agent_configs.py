@@ -4,6 +4,7 @@ only the defaults (wa_jepa_agent) or only what they change (every other preset).
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import pytest
 from omegaconf import OmegaConf
@@ -90,7 +91,9 @@ def test_the_tiny_preset_is_read_from_its_yaml():
 
 
 def test_stage1_tiny_yaml_agrees_with_the_tiny_agent_preset():
-    stage1_dir = AGENT_CONFIG_DIR.parent.parent / "configs"
+    import navsim_wajepa.configs
+
+    stage1_dir = Path(navsim_wajepa.configs.__file__).parent
     stage1 = OmegaConf.to_container(OmegaConf.load(stage1_dir / "pretrain_tiny.yaml").model)
     tiny = agent_preset_overrides("wa_jepa_agent_tiny")
     shared = set(stage1) & set(tiny)

@@ -11,7 +11,7 @@ from hydra.core.config_search_path import ConfigSearchPath
 from hydra.plugins.search_path_plugin import SearchPathPlugin
 
 # A light import (argparse only), made by every Hydra app that discovers this plugin.
-from navsim_wajepa.agent_configs.searchpath import WAJEPA_CONFIGS as WAJEPA_CONFIG_PATH
+from navsim_wajepa.searchpath import WAJEPA_CONFIGS as WAJEPA_CONFIG_PATH
 
 
 class WAJEPASearchPathPlugin(SearchPathPlugin):

@@ -27,7 +27,20 @@ from ..model.wajepa import WAJEPAConfig
 # Paper: "a fixed set of 10 seeds"; the paper does not list them, ours are 0..9.
 DEFAULT_SEEDS: Tuple[int, ...] = tuple(range(10))
 
-AGENT_CONFIG_DIR = Path(__file__).resolve().parent.parent / "agent_configs" / "agent"
+
+
+def _agent_config_dir() -> Path:
+    """``agent_configs/agent`` of the installed package ``navsim_wajepa.agent_configs`` (the top-level
+    ``agent_configs/`` folder of the repository, mapped into the package by pyproject.toml)."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("navsim_wajepa.agent_configs")
+    if spec is None or not spec.submodule_search_locations:
+        raise ImportError("navsim_wajepa.agent_configs is not installed: reinstall navsim-wajepa (pip install -e .)")
+    return Path(list(spec.submodule_search_locations)[0]) / "agent"
+
+
+AGENT_CONFIG_DIR = _agent_config_dir()
 
 
 @dataclass

@@ -1,4 +1,4 @@
-"""Reading OpenScene logs the way NAVSIM's ``SceneLoader`` does, plus multi-camera video clips.
+"""Reading OpenScene logs into NAVSIM scenes, the way NAVSIM's ``SceneLoader`` does.
 
 On-disk layout (NAVSIM / OpenScene v1.1)::
 
@@ -6,24 +6,22 @@ On-disk layout (NAVSIM / OpenScene v1.1)::
     <data_root>/sensor_blobs/<split>/<log_name>/CAM_F0/<token>.jpg ...  (cams[*]["data_path"] is
                                                            relative to sensor_blobs/<split>/)
 
-Two readers:
+``OpenSceneLogs`` applies NAVSIM's windowing (``SceneFilter``: windows ``frames[i:i+nh+nf]`` every
+``frame_interval`` frames; dropped when short, when ``has_route`` and the current frame has no
+roadblock ids, or when not in ``tokens``; keyed by the current frame's token) and NAVSIM's own
+constructors, real or stand-in (``AgentInput.from_scene_dict_list``: float32 poses local to the
+current frame; ``Scene.from_scene_dict_list``: global float64 poses, ``get_future_trajectory``
+float64). Maps: the stand-ins never build one (``map_api=None``). With the real devkit the map is
+built when ``build_map_api`` is True, or (default ``None``) when ``NUPLAN_MAPS_ROOT`` names an
+existing folder; otherwise the real ``Scene`` is built with ``map_api=None`` (see
+``scene_from_scene_dict_list``), so map-reading target builders cannot run.
 
-- ``OpenSceneLogs``: NAVSIM's windowing (``SceneFilter``: windows ``frames[i:i+nh+nf]`` every
-  ``frame_interval`` frames; dropped when short, when ``has_route`` and the current frame has no
-  roadblock ids, or when not in ``tokens``; keyed by the current frame's token) and NAVSIM's own
-  constructors from ``devkit.py`` (``AgentInput.from_scene_dict_list``: float32 poses local to the
-  current frame; ``Scene.from_scene_dict_list``: global float64 poses, ``get_future_trajectory``
-  float64). Maps: the stand-ins never build one (``map_api=None``). With the real devkit the map is
-  built when ``build_map_api`` is True, or (default ``None``) when ``NUPLAN_MAPS_ROOT`` names an
-  existing folder; otherwise the real ``Scene`` is built with ``map_api=None`` (see
-  ``devkit.scene_from_scene_dict_list``), so map-reading target builders cannot run.
-  Differences from NAVSIM, all in the direction of clearer errors: logs are the ``*.pkl`` files of
-  the folder in sorted order (NAVSIM opens every entry in ``iterdir()`` order), and every key and
-  image file a constructor will read is checked first, so that bad input is an error naming the
-  file, the frame token and the key.
-- ``ClipIndex`` / ``ClipDataset``: fixed-length H history + K future frame clips of any camera
-  subset for Stage-1 video pre-training, decoded by the fast JPEG path of ``cameras.py`` into
-  uint8 ``[C, H+K, 3, h, w]``.
+Differences from NAVSIM, all in the direction of clearer errors: logs are the ``*.pkl`` files of
+the folder in sorted order (NAVSIM opens every entry in ``iterdir()`` order), and every key and
+image file a constructor will read is checked first, so that bad input is an error naming the
+file, the frame token and the key. The log-level readers (``list_log_files``, ``load_log``,
+``require_frame_key``, ``frame_camera_entry``) are shared with Stage 1's clip index
+(``data/clips.py``).
 """
 
 from __future__ import annotations

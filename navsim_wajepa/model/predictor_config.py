@@ -35,7 +35,7 @@ class PredictorConfig:
     qk_norm: bool = False  # per-head RMSNorm of q and k (SD3.5)
     # How the ego state and history reach the action stream: "tokens+modulation" (their tokens, and an MLP
     # of them added to the action stream's adaLN vector, as SD3 adds its pooled condition to the timestep
-    # embedding) or "tokens" (the tokens alone; see the README's choices for why the default adds both).
+    # embedding) or "tokens" (the tokens alone; docs/study.md says why the default adds both).
     action_conditioning: str = "tokens+modulation"
     time_frequency_dim: int = 256  # DiT TimestepEmbedder
     activation_checkpointing: bool = False  # recompute each block in backward (training only): memory for time

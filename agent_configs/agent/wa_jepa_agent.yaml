@@ -1,6 +1,8 @@
 # WA-JEPA, the paper's recipe: V-JEPA 2 ViT-L/16 encoder, 4 cameras x 4 history frames at
 # 256x512, MMDiT joint future-action flow predictor, 4 Euler steps.
-# Every field of `config` is documented in navsim_wajepa/agent/config.py and the README.
+# Every field of `config` is documented in navsim_wajepa/agent/config.py (agent fields) and
+# navsim_wajepa/model/wajepa.py (WAJEPAConfig, the model fields it inherits); this file restates the
+# defaults (a test keeps them equal), and every other preset sets only what it changes.
 _target_: navsim_wajepa.agent.agent.WAJEPAAgent
 _convert_: 'all'
 
