@@ -124,7 +124,7 @@ def test_a_truncated_camera_jpeg_in_the_stage2_path_names_the_token_and_the_log(
     dataset = _dataset(logs, WAJEPAAgent(SAMPLING, tiny_agent_config(image_size=(32, 64))))
     with pytest.raises(CameraImageError, match=r"token [0-9a-f]{16} of log log_a: .*truncated") as error:
         dataset[0]
-    assert victim.name in str(error.value)  # the stand-in loader names the file; NAVSIM's own names none
+    assert victim.name in str(error.value)  # named by our reader, also where NAVSIM's Image.open names no file
 
 
 @pytest.mark.parametrize("camera_cache", ["uint8", "jpeg"])

@@ -29,7 +29,7 @@ from __future__ import annotations
 import os
 import pickle
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Union
 
 from . import (
     CAMERA_FIELD_NAMES,
@@ -269,15 +269,49 @@ class OpenSceneLogs:
                         f"of log {log_path} not found"
                     )
 
+    def _camera_images(self, token: str, num_frames: int) -> List[Tuple[str, int, Path]]:
+        """(camera, frame index, image path) of every image the constructors read in the first
+        ``num_frames`` frames (checked by ``_check_frames`` to exist)."""
+        log_path, start, window = self._entry(token)
+        images = []
+        for offset in range(num_frames):
+            cams = window[offset]["cams"]
+            camera_keys = {key.lower(): key for key in cams}
+            for sensor in self.sensor_config.get_sensors_at_iteration(offset):
+                if sensor != "lidar_pc":
+                    images.append((sensor, start + offset, self.sensor_blobs_path / cams[camera_keys[sensor]]["data_path"]))
+        return images
+
+    def _constructed(self, token: str, num_frames: int, construct: Callable[[], Any]) -> Any:
+        """``construct()``; when it fails to decode an image (NAVSIM's ``Image.open`` raises an
+        ``OSError`` such as "image file is truncated", which names no file), the error names the
+        first image of the window that does not decode."""
+        try:
+            return construct()
+        except FileNotFoundError:
+            raise
+        except OSError as error:
+            from PIL import Image
+
+            for sensor, frame_index, path in self._camera_images(token, num_frames):
+                try:
+                    with Image.open(path) as image:
+                        image.load()
+                except OSError:
+                    raise OSError(f"camera {sensor} image {path} (frame {frame_index}) is corrupt or truncated: "
+                                  f"{error}") from error
+            raise
+
     def get_agent_input_from_token(self, token: str) -> AgentInput:
         """``AgentInput.from_scene_dict_list`` of the window: nh frames, float32 local poses."""
-        self._check_frames(token, self.scene_filter.num_history_frames, AGENT_INPUT_KEYS)
-        return AgentInput.from_scene_dict_list(
+        history = self.scene_filter.num_history_frames
+        self._check_frames(token, history, AGENT_INPUT_KEYS)
+        return self._constructed(token, history, lambda: AgentInput.from_scene_dict_list(
             self.scene_frame_dicts(token),
             self.sensor_blobs_path,
-            num_history_frames=self.scene_filter.num_history_frames,
+            num_history_frames=history,
             sensor_config=self.sensor_config,
-        )
+        ))
 
     def get_scene_from_token(self, token: str) -> Scene:
         """``Scene.from_scene_dict_list`` of the window (history + future frames, global poses)."""
@@ -292,11 +326,11 @@ class OpenSceneLogs:
                     f"OpenScene log {log_path}: frame {start + offset} (token {frame_token(frame)}): key 'lidar_path' "
                     "is None; a Scene needs a lidar_path string"
                 )
-        return scene_from_scene_dict_list(
+        return self._constructed(token, len(window), lambda: scene_from_scene_dict_list(
             window,
             self.sensor_blobs_path,
             num_history_frames=self.scene_filter.num_history_frames,
             num_future_frames=self.scene_filter.num_future_frames,
             sensor_config=self.sensor_config,
             build_map_api=self.build_map_api,
-        )
+        ))
