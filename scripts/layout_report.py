@@ -7,6 +7,7 @@ Standard library only (``ast``); nothing is imported, so it runs without torch o
     python scripts/layout_report.py            # everything
     python scripts/layout_report.py --check    # exit 1 on a cycle, a private import or a module
                                                 # over --max-lines
+    python scripts/layout_report.py --root DIR # another checkout (e.g. an older commit's worktree)
 
 Imports inside functions count too: a lazy import is still a dependency.
 """
@@ -108,7 +109,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--max-lines", type=int, default=600)
     parser.add_argument("--check", action="store_true", help="exit 1 when a goal of the layout is broken")
+    parser.add_argument("--root", type=Path, default=None, help="the checkout to report on (default: this one)")
     args = parser.parse_args(argv)
+    global ROOT
+    if args.root is not None:
+        ROOT = args.root.resolve()
 
     files = sorted((ROOT / PACKAGE).rglob("*.py"))
     modules = known_modules(files)

@@ -185,26 +185,42 @@ def _measure(name: str, batch: int, step: Callable[[], Any], device: torch.devic
     return PartCost(name, batch, flops["total"], flops["by_module"], flops["attention"], elapsed, peak, kind, mfu)
 
 
+def _release_memory(device: torch.device) -> None:
+    """Return freed memory: to the CUDA allocator's pool's owner, or (glibc) to the OS, so that the
+    next part's resident-set peak starts from what is really in use."""
+    import gc
+
+    gc.collect()
+    if device.type == "cuda":
+        torch.cuda.empty_cache()
+    elif sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            ctypes.CDLL("libc.so.6").malloc_trim(0)
+        except (OSError, AttributeError):  # not glibc: the peak then includes memory kept by the allocator
+            pass
+
+
 def _bytes(params: Sequence[torch.nn.Parameter]) -> int:
     return int(sum(p.numel() * p.element_size() for p in params))
 
 
-def profile_config(overrides: Dict[str, Any], batch: int = 1, seeds: int = 10, device: str = "cpu",
-                   peak_tflops: Optional[float] = None, warmup: bool = True) -> Dict[str, Any]:
-    """Measure the three parts for one agent config; returns a JSON-able dict."""
-    from dataclasses import replace
+def _autocast(device: torch.device, dtype: Optional[str]):
+    """What Lightning's precision=bf16-mixed does on a GPU; nothing on the CPU."""
+    if device.type != "cuda" or dtype is None:
+        return contextlib.nullcontext()
+    return torch.autocast("cuda", dtype=getattr(torch, dtype))
 
+
+def _profile_agent(cfg, data: Dict[str, torch.Tensor], seeds: int, dev: torch.device, peak: Optional[float],
+                   warmup: bool, baseline: int):
+    """The Stage-2 training step, then the sampling pass on the same agent without its training state.
+    Returns (stage-2 cost, sampling cost, parameter counts); the agent is freed on return, so that on a
+    24 GB machine the full-size Stage-1 model and its optimiser never sit beside the Stage-2 ones."""
     from ..agent.agent import WAJEPAAgent
-    from ..agent.config import WAJEPAAgentConfig
     from ..devkit import TrajectorySampling
-    from ..model.wajepa import WAJEPA
 
-    dev = torch.device(device)
-    baseline = _reset_peak(dev)
-    cfg = WAJEPAAgentConfig(**overrides)
-    peak = device_peak_tflops(dev, peak_tflops)
-    g = torch.Generator().manual_seed(0)
-    data = random_inputs(cfg, batch, dev, g)
     agent = WAJEPAAgent(TrajectorySampling(time_horizon=4, interval_length=0.5), cfg).to(dev)
     optimizer = agent.get_optimizers()["optimizer"]
     groups: Dict[str, int] = {}
@@ -213,58 +229,83 @@ def profile_config(overrides: Dict[str, Any], batch: int = 1, seeds: int = 10, d
         groups[name] = groups.get(name, 0) + int(sum(p.numel() for p in group["params"]))
     target = agent.model.target_encoder
 
-    def autocast():  # what Lightning's precision=bf16-mixed does on a GPU
-        if dev.type != "cuda" or cfg.autocast_dtype is None:
-            return contextlib.nullcontext()
-        return torch.autocast("cuda", dtype=getattr(torch, cfg.autocast_dtype))
-
     def stage2_step():
         agent.train()
         optimizer.zero_grad(set_to_none=True)
-        with autocast():
+        with _autocast(dev, cfg.autocast_dtype):
             loss = agent.compute_loss(data, data, agent.forward(data))
         loss.backward()
         optimizer.step()
         if target is not None:
             agent.model.update_target_encoder(cfg.ema_momentum_start)
 
-    stage2 = _measure("stage2_train_step", batch, stage2_step, dev, peak, warmup, baseline)
+    stage2 = _measure("stage2_train_step", data["cameras"].shape[0], stage2_step, dev, peak, warmup, baseline)
     trainable = [p for p in agent.parameters() if p.requires_grad]
     fixed = {"parameters": _bytes(trainable), "gradients": _bytes(trainable),
              "adamw_state": 2 * _bytes(trainable), "ema_target_encoder": _bytes(list(target.parameters())) if target else 0}
     stage2.memory_breakdown = {**fixed, "activations_and_workspace": max(0, stage2.peak_memory_bytes - sum(fixed.values()))}
+    parameters = {"optimiser_groups": groups, "ema_target_encoder": int(sum(p.numel() for p in target.parameters())) if target else 0,
+                  "total": int(sum(p.numel() for p in agent.parameters()))}
 
-    stage1_parts = {"model": WAJEPA(replace(cfg.model_config(), stage=1), build_target_encoder=True).to(dev)}
-    stage1_parts["optimizer"] = torch.optim.AdamW([p for p in stage1_parts["model"].parameters() if p.requires_grad], lr=1e-4)
-
-    def stage1_step():
-        stage1_parts["optimizer"].zero_grad(set_to_none=True)
-        with autocast():
-            loss, _ = stage1_parts["model"].stage1_loss(data["cameras"], data["future_cameras"],
-                                                        generator=torch.Generator(device=dev).manual_seed(0))
-        loss.backward()
-        stage1_parts["optimizer"].step()
-
-    stage1 = _measure("stage1_train_step", batch, stage1_step, dev, peak, warmup, baseline)
-    stage1_parts.clear()  # free the Stage-1 model before the sampling pass is measured
+    optimizer.zero_grad(set_to_none=True)
+    optimizer.state.clear()
     agent.eval()
     # Inference needs no parameter gradients; without them FlopCounterMode's module tracker does not trip
     # over the views that no_grad makes of parameters (requires_grad but no grad_fn).
     agent.requires_grad_(False)
+    _release_memory(dev)
     one_scene = {k: v[:1] for k, v in data.items()}
 
     def sampling_pass():
         agent.sample_trajectories(one_scene, list(range(seeds)))
 
     sampling = _measure(f"sampling_{seeds}_seeds_one_scene", 1, sampling_pass, dev, peak, warmup, baseline)
+    return stage2, sampling, parameters
+
+
+def _profile_stage1(cfg, data: Dict[str, torch.Tensor], dev: torch.device, peak: Optional[float], warmup: bool,
+                    baseline: int) -> PartCost:
+    """One Stage-1 step (hybrid masks, flow loss, AdamW) of the same model size."""
+    from dataclasses import replace
+
+    from ..model.wajepa import WAJEPA
+
+    model = WAJEPA(replace(cfg.model_config(), stage=1), build_target_encoder=True).to(dev)
+    optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
+
+    def stage1_step():
+        optimizer.zero_grad(set_to_none=True)
+        with _autocast(dev, cfg.autocast_dtype):
+            loss, _ = model.stage1_loss(data["cameras"], data["future_cameras"],
+                                        generator=torch.Generator(device=dev).manual_seed(0))
+        loss.backward()
+        optimizer.step()
+
+    return _measure("stage1_train_step", data["cameras"].shape[0], stage1_step, dev, peak, warmup, baseline)
+
+
+def profile_config(overrides: Dict[str, Any], batch: int = 1, seeds: int = 10, device: str = "cpu",
+                   peak_tflops: Optional[float] = None, warmup: bool = True) -> Dict[str, Any]:
+    """Measure the three parts for one agent config; returns a JSON-able dict. The parts run one after
+    another, each freeing what it built: the Stage-2 step, the sampling pass, the Stage-1 step."""
+    from ..agent.config import WAJEPAAgentConfig
+
+    dev = torch.device(device)
+    baseline = _reset_peak(dev)
+    cfg = WAJEPAAgentConfig(**overrides)
+    peak = device_peak_tflops(dev, peak_tflops)
+    data = random_inputs(cfg, batch, dev, torch.Generator().manual_seed(0))
+    stage2, sampling, parameters = _profile_agent(cfg, data, seeds, dev, peak, warmup, baseline)
+    _release_memory(dev)
+    stage1 = _profile_stage1(cfg, data, dev, peak, warmup, baseline)
+    _release_memory(dev)
     return {
         "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in overrides.items()},
         "device": torch.cuda.get_device_name(dev) if dev.type == "cuda" else f"cpu ({os.cpu_count()} cores, "
                                                                                  f"{torch.get_num_threads()} threads)",
         "peak_bf16_tflops": peak,
         "activation_checkpointing": cfg.activation_checkpointing,
-        "parameters": {"optimiser_groups": groups, "ema_target_encoder": int(sum(p.numel() for p in target.parameters())) if target else 0,
-                       "total": int(sum(p.numel() for p in agent.parameters()))},
+        "parameters": parameters,
         "parts": [asdict(p) for p in (stage2, stage1, sampling)],
     }
 
