@@ -47,6 +47,22 @@ def test_profile_tiny_measures_the_three_parts_and_projects_gpu_hours(tmp_path, 
     assert doubled["stage2_navtrain_epoch_gpu_hours"] == pytest.approx(2 * expected)
 
 
+def test_profile_compares_the_stage2_step_with_activation_checkpointing_flipped(tmp_path, capsys):
+    out = tmp_path / "profile.json"
+    assert profile_cli(["--tiny", "--compare-checkpointing", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    result = json.loads(out.read_text())
+    assert result["activation_checkpointing"] is False  # the tiny preset's setting
+    other = result["stage2_other_checkpointing"]
+    assert other["activation_checkpointing"] is True and other["name"] == "stage2_train_step"
+    stage2 = result["parts"][0]
+    # recomputing the blocks in backward does the forward's work twice: more FLOPs, the same parameters
+    assert other["flops"] > stage2["flops"]
+    assert other["memory_breakdown"]["parameters"] == stage2["memory_breakdown"]["parameters"]
+    assert isinstance(result["projections"]["stage2_batch_that_fits_other_checkpointing"], int)
+    assert "with it on" in printed
+
+
 def test_gpu_check_script_runs_on_the_cpu_with_the_tiny_config(tmp_path):
     out = tmp_path / "gpu_check"
     proc = subprocess.run(["bash", str(ROOT / "scripts" / "gpu_check.sh"), str(out), "--tiny"], capture_output=True,

@@ -171,7 +171,20 @@ def random_inputs(cfg, batch: int, device: torch.device, generator: torch.Genera
 def _measure(name: str, batch: int, step: Callable[[], Any], device: torch.device, peak_tflops: Optional[float],
              warmup: bool, baseline: int) -> PartCost:
     """``baseline``: on the CPU, the resident set before any model existed (the Python and torch
-    runtime), subtracted from the part's peak."""
+    runtime), subtracted from the part's peak. ``warmup``: True (3 passes: FLOP count, warm-up, timed),
+    False (2: FLOP count, timed), or "single" (1: the FLOP-counting pass is also the timed one; its time
+    includes FlopCounterMode's per-operator overhead, small beside full-size matrix products)."""
+    if warmup == "single":
+        _reset_peak(device)
+        start = time.perf_counter()
+        flops = count_flops(step)
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        elapsed = time.perf_counter() - start
+        peak = max(0, _peak(device) - (baseline if device.type != "cuda" else 0))
+        mfu = flops["total"] / elapsed / (peak_tflops * 1e12) if peak_tflops else None
+        kind = "cuda max_memory_allocated" if device.type == "cuda" else "cpu peak resident set over the runtime's"
+        return PartCost(name, batch, flops["total"], flops["by_module"], flops["attention"], elapsed, peak, kind, mfu)
     flops = count_flops(step)  # also the warm-up of kernels and allocator
     if warmup:
         step()
@@ -214,9 +227,10 @@ def _autocast(device: torch.device, dtype: Optional[str]):
 
 
 def _profile_agent(cfg, data: Dict[str, torch.Tensor], seeds: int, dev: torch.device, peak: Optional[float],
-                   warmup: bool, baseline: int):
+                   warmup: bool, baseline: int, sample: bool = True):
     """The Stage-2 training step, then the sampling pass on the same agent without its training state.
-    Returns (stage-2 cost, sampling cost, parameter counts); the agent is freed on return, so that on a
+    Returns (stage-2 cost, sampling cost or None without ``sample``, parameter counts); the agent is freed
+    on return, so that on a
     24 GB machine the full-size Stage-1 model and its optimiser never sit beside the Stage-2 ones."""
     from ..agent.agent import WAJEPAAgent
     from ..devkit import TrajectorySampling
@@ -247,6 +261,8 @@ def _profile_agent(cfg, data: Dict[str, torch.Tensor], seeds: int, dev: torch.de
     parameters = {"optimiser_groups": groups, "ema_target_encoder": int(sum(p.numel() for p in target.parameters())) if target else 0,
                   "total": int(sum(p.numel() for p in agent.parameters()))}
 
+    if not sample:
+        return stage2, None, parameters
     optimizer.zero_grad(set_to_none=True)
     optimizer.state.clear()
     agent.eval()
@@ -285,9 +301,14 @@ def _profile_stage1(cfg, data: Dict[str, torch.Tensor], dev: torch.device, peak:
 
 
 def profile_config(overrides: Dict[str, Any], batch: int = 1, seeds: int = 10, device: str = "cpu",
-                   peak_tflops: Optional[float] = None, warmup: bool = True) -> Dict[str, Any]:
+                   peak_tflops: Optional[float] = None, warmup: Any = True,
+                   compare_checkpointing: bool = False,
+                   on_part: Optional[Callable[[Dict[str, Any]], None]] = None) -> Dict[str, Any]:
     """Measure the three parts for one agent config; returns a JSON-able dict. The parts run one after
-    another, each freeing what it built: the Stage-2 step, the sampling pass, the Stage-1 step."""
+    another, each freeing what it built: the Stage-2 step, the sampling pass, the Stage-1 step; with
+    ``compare_checkpointing``, last, the Stage-2 step again with activation checkpointing flipped.
+    ``on_part(partial result)`` is called after each part (``wajepa profile --json`` saves it, so that a
+    run stopped early keeps what it measured)."""
     from ..agent.config import WAJEPAAgentConfig
 
     dev = torch.device(device)
@@ -295,18 +316,32 @@ def profile_config(overrides: Dict[str, Any], batch: int = 1, seeds: int = 10, d
     cfg = WAJEPAAgentConfig(**overrides)
     peak = device_peak_tflops(dev, peak_tflops)
     data = random_inputs(cfg, batch, dev, torch.Generator().manual_seed(0))
-    stage2, sampling, parameters = _profile_agent(cfg, data, seeds, dev, peak, warmup, baseline)
-    _release_memory(dev)
-    stage1 = _profile_stage1(cfg, data, dev, peak, warmup, baseline)
-    _release_memory(dev)
-    return {
+    header = {
         "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in overrides.items()},
         "device": torch.cuda.get_device_name(dev) if dev.type == "cuda" else f"cpu ({os.cpu_count()} cores, "
                                                                                  f"{torch.get_num_threads()} threads)",
         "peak_bf16_tflops": peak,
         "activation_checkpointing": cfg.activation_checkpointing,
+    }
+    stage2, sampling, parameters = _profile_agent(cfg, data, seeds, dev, peak, warmup, baseline)
+    _release_memory(dev)
+    if on_part is not None:
+        on_part({**header, "parameters": parameters, "parts": [asdict(p) for p in (stage2, sampling)], "complete": False})
+    stage1 = _profile_stage1(cfg, data, dev, peak, warmup, baseline)
+    _release_memory(dev)
+    other = None
+    if compare_checkpointing:
+        from dataclasses import replace
+
+        flipped = replace(cfg, activation_checkpointing=not cfg.activation_checkpointing)
+        other_step, _, _ = _profile_agent(flipped, data, seeds, dev, peak, warmup, baseline, sample=False)
+        other = {"activation_checkpointing": flipped.activation_checkpointing, **asdict(other_step)}
+        _release_memory(dev)
+    return {
+        **header,
         "parameters": parameters,
         "parts": [asdict(p) for p in (stage2, stage1, sampling)],
+        "stage2_other_checkpointing": other,
     }
 
 
@@ -317,18 +352,25 @@ def projections(result: Dict[str, Any], mfu: float, peak_tflops: float, stage1_c
     stage2, stage1 = parts["stage2_train_step"], parts["stage1_train_step"]
     sampling = next(p for name, p in parts.items() if name.startswith("sampling_"))
     per_sample2, per_sample1 = stage2["flops"] / stage2["batch"], stage1["flops"] / stage1["batch"]
-    breakdown = stage2["memory_breakdown"]
-    fixed = sum(v for k, v in breakdown.items() if k != "activations_and_workspace")
-    per_sample_memory = breakdown["activations_and_workspace"] / stage2["batch"]
-    fits = int((memory_gb * 2**30 - fixed) // per_sample_memory) if per_sample_memory > 0 else None
+    other = result.get("stage2_other_checkpointing")
     return {
         "formula": "hours = samples x FLOPs per sample / (peak FLOP/s x MFU) / 3600",
         "mfu": mfu, "peak_bf16_tflops": peak_tflops,
         "stage2_navtrain_epoch_gpu_hours": NAVTRAIN_SAMPLES * per_sample2 / rate / 3600,
         "stage1_epoch_gpu_hours": stage1_clips * per_sample1 / rate / 3600, "stage1_clips": stage1_clips,
         "navtest_10_seed_scoring_gpu_hours": NAVTEST_SCENES * sampling["flops"] / rate / 3600,
-        "memory_gb": memory_gb, "stage2_batch_that_fits": fits,
+        "memory_gb": memory_gb, "stage2_batch_that_fits": batch_that_fits(stage2, memory_gb),
+        "stage2_batch_that_fits_other_checkpointing": batch_that_fits(other, memory_gb) if other else None,
     }
+
+
+def batch_that_fits(stage2: Dict[str, Any], memory_gb: float) -> Optional[int]:
+    """The largest Stage-2 batch in ``memory_gb``: the fixed memory (weights, gradients, AdamW state, EMA
+    target) plus the measured step's activations and workspace per sample, times the batch."""
+    breakdown = stage2["memory_breakdown"]
+    fixed = sum(v for k, v in breakdown.items() if k != "activations_and_workspace")
+    per_sample_memory = breakdown["activations_and_workspace"] / stage2["batch"]
+    return int((memory_gb * 2**30 - fixed) // per_sample_memory) if per_sample_memory > 0 else None
 
 
 def _parse_overrides(items: Sequence[str]) -> Dict[str, Any]:
@@ -369,6 +411,7 @@ def format_report(result: Dict[str, Any], projected: Dict[str, Any]) -> str:
                      f"{modules} | {_human(p['attention_flops'], 'FLOP')} | {p['seconds']:.2f} | "
                      f"{p['peak_memory_bytes'] / 2**30:.2f} GiB ({p['memory_kind']}) | {mfu} |")
     breakdown = result["parts"][0]["memory_breakdown"]
+    other = result.get("stage2_other_checkpointing")
     lines += ["", "Stage-2 step memory: " + ", ".join(f"{k} {v / 2**30:.2f} GiB" for k, v in breakdown.items()), "",
               f"Projections ({projected['formula']}; MFU {100 * projected['mfu']:.0f}% of {projected['peak_bf16_tflops']:.0f} "
               "TFLOP/s bf16):",
@@ -377,7 +420,11 @@ def format_report(result: Dict[str, Any], projected: Dict[str, Any]) -> str:
               f"- 10-seed scoring of navtest ({NAVTEST_SCENES} scenes, model only): "
               f"{projected['navtest_10_seed_scoring_gpu_hours']:.2f} GPU-hours",
               f"- Stage-2 batch that fits {projected['memory_gb']:.0f} GB: {projected['stage2_batch_that_fits']} "
-              "(fixed memory plus the batch-1 activations times the batch; CPU resident sets include the runtime)"]
+              f"with activation checkpointing {'on' if result['activation_checkpointing'] else 'off'}"
+              + (f", {projected['stage2_batch_that_fits_other_checkpointing']} with it "
+                 f"{'on' if other['activation_checkpointing'] else 'off'} (step {other['seconds']:.2f} s, peak "
+                 f"{other['peak_memory_bytes'] / 2**30:.2f} GiB)" if other else "")
+              + " (fixed memory plus the batch-1 activations times the batch; CPU resident sets include the runtime)"]
     return "\n".join(lines) + "\n"
 
 
@@ -395,6 +442,11 @@ def profile_cli(argv: Optional[List[str]] = None) -> int:
     parser.add_argument("--stage1-clips", type=int, default=NAVTRAIN_SAMPLES, help="clips in one Stage-1 epoch")
     parser.add_argument("--memory-gb", type=float, default=80.0, help="memory the batch-size estimate is for")
     parser.add_argument("--json", type=Path, default=None, help="also write the results here")
+    parser.add_argument("--compare-checkpointing", action="store_true",
+                        help="also run the Stage-2 step with activation checkpointing flipped, for its memory and time")
+    parser.add_argument("--single-pass", action="store_true",
+                        help="one pass per part: the FLOP-counting pass is also the timed one (the full-size config "
+                             "on a CPU in about half the time of --no-warmup)")
     parser.add_argument("--no-warmup", action="store_true",
                         help="time the pass right after the FLOP-counting one (2 passes per part instead of 3: the "
                              "full-size config on a CPU)")
@@ -405,7 +457,16 @@ def profile_cli(argv: Optional[List[str]] = None) -> int:
         overrides = {**(tiny_overrides() if args.tiny else {}), **_parse_overrides(args.overrides)}
         if torch.device(args.device).type == "cpu":
             overrides.setdefault("autocast_dtype", None)  # bf16 autocast is a CUDA setting of the agent
-        result = profile_config(overrides, args.batch, args.seeds, args.device, args.peak_tflops, warmup=not args.no_warmup)
+        from ..fileio import atomic_write_text
+
+        def save_partial(partial: Dict[str, Any]) -> None:
+            if args.json is not None:
+                atomic_write_text(args.json, json.dumps(partial, indent=1) + "\n")
+
+        warmup: Any = "single" if args.single_pass else not args.no_warmup
+        result = profile_config(overrides, args.batch, args.seeds, args.device, args.peak_tflops, warmup=warmup,
+                                compare_checkpointing=args.compare_checkpointing, on_part=save_partial)
+        result["complete"] = True
     except (ValueError, TypeError) as error:
         print(f"wajepa profile: error: {error}", file=sys.stderr)
         return 2
@@ -414,8 +475,6 @@ def profile_cli(argv: Optional[List[str]] = None) -> int:
     result["projections"] = projected
     print(format_report(result, projected))
     if args.json is not None:
-        from ..fileio import atomic_write_text
-
         atomic_write_text(args.json, json.dumps(result, indent=1) + "\n")
     return 0
 
