@@ -169,27 +169,22 @@ def random_inputs(cfg, batch: int, device: torch.device, generator: torch.Genera
 
 
 def _measure(name: str, batch: int, step: Callable[[], Any], device: torch.device, peak_tflops: Optional[float],
-             warmup: bool, baseline: int) -> PartCost:
+             warmup: Any, baseline: int) -> PartCost:
     """``baseline``: on the CPU, the resident set before any model existed (the Python and torch
     runtime), subtracted from the part's peak. ``warmup``: True (3 passes: FLOP count, warm-up, timed),
     False (2: FLOP count, timed), or "single" (1: the FLOP-counting pass is also the timed one; its time
     includes FlopCounterMode's per-operator overhead, small beside full-size matrix products)."""
     if warmup == "single":
+        counted: Dict[str, Any] = {}
         _reset_peak(device)
-        start = time.perf_counter()
-        flops = count_flops(step)
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        elapsed = time.perf_counter() - start
-        peak = max(0, _peak(device) - (baseline if device.type != "cuda" else 0))
-        mfu = flops["total"] / elapsed / (peak_tflops * 1e12) if peak_tflops else None
-        kind = "cuda max_memory_allocated" if device.type == "cuda" else "cpu peak resident set over the runtime's"
-        return PartCost(name, batch, flops["total"], flops["by_module"], flops["attention"], elapsed, peak, kind, mfu)
-    flops = count_flops(step)  # also the warm-up of kernels and allocator
-    if warmup:
-        step()
-    _reset_peak(device)
-    elapsed = seconds(step, device)
+        elapsed = seconds(lambda: counted.update(count_flops(step)), device)
+        flops = counted
+    else:
+        flops = count_flops(step)  # also the warm-up of kernels and allocator
+        if warmup:
+            step()
+        _reset_peak(device)
+        elapsed = seconds(step, device)
     # On the CPU the resident set is the process's: meaningful for the first profile of a process (what
     # `wajepa profile` runs); later ones in the same process reuse memory the allocator kept.
     peak = max(0, _peak(device) - (baseline if device.type != "cuda" else 0))
