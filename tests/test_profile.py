@@ -12,7 +12,13 @@ from pathlib import Path
 import pytest
 import torch
 
-from navsim_wajepa.eval.profile import NAVTRAIN_SAMPLES, count_flops, profile_cli, projections
+from navsim_wajepa.eval.profile import (
+    NAVTRAIN_SAMPLES,
+    LiveTensorBytes,
+    count_flops,
+    profile_cli,
+    projections,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -72,3 +78,59 @@ def test_gpu_check_script_runs_on_the_cpu_with_the_tiny_config(tmp_path):
     assert set(report["profile"]) == {"1", "2", "4"} and report["seeds"]["seeds"] == 10
     assert report["jpeg"]["within_jpeg_tolerance"] is True
     assert "SDPA under bf16" in (out / "gpu_check.md").read_text()
+
+
+def test_live_tensor_bytes_counts_allocations_once_not_views_and_forgets_what_is_freed():
+    weight = torch.randn(64, 32, requires_grad=True)
+    x = torch.randn(16, 64)
+    with LiveTensorBytes() as tracked:
+        y = x @ weight  # 16 x 32 float32 = 2048 bytes
+        view = y.t()
+        assert tracked.live == 16 * 32 * 4  # the view and the weight are not allocations
+        del y, view
+        assert tracked.live == 0
+        loss = torch.tanh(x @ weight).sum()  # tanh keeps its output for the backward; the product is freed
+        assert tracked.live == 16 * 32 * 4 + 4
+        loss.backward()
+    assert tracked.peak >= 16 * 32 * 4 + weight.numel() * 4  # the weight's gradient was allocated in the pass
+
+
+def test_activation_checkpointing_cuts_the_activations_held_by_encoder_and_by_predictor(tmp_path):
+    out = tmp_path / "checkpointing.json"
+    proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "bench_checkpointing.py"), "--tiny", "--warmup", "0",
+                           "--json", str(out)], capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    held = {name: row["activation_bytes"] for name, row in json.loads(out.read_text())["settings"].items()}
+    assert held["encoder"] < held["off"] and held["predictor"] < held["off"]
+    assert held["both"] < min(held["encoder"], held["predictor"])
+    # the two savings add up: the components hold their activations independently
+    assert held["off"] - held["both"] == (held["off"] - held["encoder"]) + (held["off"] - held["predictor"])
+    assert "| both |" in proc.stdout
+
+
+def test_attention_of_a_training_step_gets_no_mask_and_unit_stride_heads(monkeypatch, make_agent_config):
+    """The fused SDPA kernels (flash, memory-efficient) take neither an explicit mask nor heads whose last
+    dimension is strided: every attention call of a Stage-2 step (encoder, EMA target, predictor) must
+    qualify."""
+    from navsim_wajepa.agent.agent import WAJEPAAgent
+    from navsim_wajepa.devkit import TrajectorySampling
+    from navsim_wajepa.eval.profile import random_inputs
+
+    calls = []
+    sdpa = torch.nn.functional.scaled_dot_product_attention
+
+    def recording_sdpa(q, k, v, *args, **kwargs):
+        calls.append({"mask": args[0] if args else kwargs.get("attn_mask"),
+                      "strides": [t.stride(-1) for t in (q, k, v)], "dtypes": {t.dtype for t in (q, k, v)}})
+        return sdpa(q, k, v, *args, **kwargs)
+
+    monkeypatch.setattr(torch.nn.functional, "scaled_dot_product_attention", recording_sdpa)
+    cfg = make_agent_config()
+    agent = WAJEPAAgent(TrajectorySampling(time_horizon=4, interval_length=0.5), cfg)
+    data = random_inputs(cfg, 2, torch.device("cpu"), torch.Generator().manual_seed(0))
+    agent.compute_loss(data, data, agent.forward(data)).backward()
+    encoder_depth = len(agent.model.encoder.backbone.blocks)
+    assert len(calls) >= cfg.predictor_depth + 2 * encoder_depth  # every layer of both encoders and the predictor
+    assert all(call["mask"] is None for call in calls)
+    assert all(call["strides"] == [1, 1, 1] and len(call["dtypes"]) == 1 for call in calls)

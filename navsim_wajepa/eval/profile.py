@@ -33,6 +33,8 @@ from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional, Sequence
 
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils._pytree import tree_leaves
 
 # Dense (no sparsity) bf16 tensor-core peaks in TFLOP/s, from the vendors' data sheets.
 BF16_PEAK_TFLOPS: Dict[str, float] = {
@@ -141,6 +143,50 @@ def count_flops(fn: Callable[[], Any]) -> Dict[str, Any]:
     by_module = {name: float(sum(ops.values())) for name, ops in counts.items() if name != "Global" and "." not in name}
     attention = sum(float(v) for op, v in counts.get("Global", {}).items() if "attention" in str(op))
     return {"total": float(counter.get_total_flops()), "by_module": by_module, "attention": attention}
+
+
+class LiveTensorBytes(TorchDispatchMode):
+    """Bytes of the tensor storages allocated while the mode is on and still alive, and their peak: on any
+    device, without the allocator's caching or fragmentation. An operator's output is an allocation when its
+    schema says it aliases nothing (views and in-place results reuse a storage: not counted, so neither
+    are the weights and the inputs). ``live`` read between the forward and the backward pass is what
+    autograd holds for the backward: the activation memory that activation checkpointing trades for
+    recomputation."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.live = 0
+        self.peak = 0
+        self._tracked: Dict[int, Any] = {}
+
+    def _release(self, key: int, nbytes: int) -> None:
+        if self._tracked.pop(key, None) is not None:
+            self.live -= nbytes
+
+    def _track(self, tensor: torch.Tensor) -> None:
+        import weakref
+        from functools import partial
+
+        storage = tensor.untyped_storage()
+        key, nbytes = id(storage), storage.nbytes()
+        if key in self._tracked or nbytes == 0:
+            return
+        # torch keeps a storage's Python object alive while any tensor uses the storage, so the callback
+        # runs when the memory is freed.
+        self._tracked[key] = weakref.ref(storage, partial(lambda k, n, _: self._release(k, n), key, nbytes))
+        self.live += nbytes
+        self.peak = max(self.peak, self.live)
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        out = func(*args, **(kwargs or {}))
+        returns = func._schema.returns
+        values = out if isinstance(out, (tuple, list)) and len(returns) > 1 else (out,)
+        for ret, value in zip(returns, values):
+            if ret.alias_info is None:
+                for item in tree_leaves(value):
+                    if isinstance(item, torch.Tensor) and item.device.type != "meta":
+                        self._track(item)
+        return out
 
 
 def seconds(fn: Callable[[], Any], device: torch.device) -> float:
@@ -368,7 +414,8 @@ def batch_that_fits(stage2: Dict[str, Any], memory_gb: float) -> Optional[int]:
     return int((memory_gb * 2**30 - fixed) // per_sample_memory) if per_sample_memory > 0 else None
 
 
-def _parse_overrides(items: Sequence[str]) -> Dict[str, Any]:
+def parse_overrides(items: Sequence[str]) -> Dict[str, Any]:
+    """``key=value`` command-line items (values as YAML) as ``WAJEPAAgentConfig`` overrides."""
     import yaml
 
     out: Dict[str, Any] = {}
@@ -449,7 +496,7 @@ def profile_cli(argv: Optional[List[str]] = None) -> int:
     if args.batch < 1 or args.seeds < 1:
         parser.error("--batch and --seeds must be positive")
     try:
-        overrides = {**(tiny_overrides() if args.tiny else {}), **_parse_overrides(args.overrides)}
+        overrides = {**(tiny_overrides() if args.tiny else {}), **parse_overrides(args.overrides)}
         if torch.device(args.device).type == "cpu":
             overrides.setdefault("autocast_dtype", None)  # bf16 autocast is a CUDA setting of the agent
         from ..fileio import atomic_write_text
