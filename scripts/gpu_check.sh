@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # One command for someone lent a single H100 or H200: which SDPA kernel attention uses under bf16,
 # `wajepa profile` of the paper's config at batch 1, 2 and 4 (step time, MFU, peak memory), 10 seeds
-# batched vs one by one, and the GPU JPEG decode of the training cache against the CPU path.
+# batched vs one by one, the GPU JPEG decode of the training cache against the CPU path, and what
+# activation checkpointing saves in the encoder and in the predictor.
 # Installs nothing beyond the project's own install. Budget: under 8 minutes on an H100.
 #
 #   bash scripts/gpu_check.sh [OUT_DIR] [--tiny]     # --tiny: the CPU-sized config (the tests run this)
@@ -13,7 +14,7 @@ extra=()
 for arg in "$@"; do
   case "$arg" in
     --tiny) extra+=(--tiny) ;;
-    -h|--help) sed -n '2,9p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,10p' "$0"; exit 0 ;;
     *) out="$arg" ;;
   esac
 done

@@ -12,13 +12,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from navsim_wajepa.eval.profile import (
-    NAVTRAIN_SAMPLES,
-    LiveTensorBytes,
-    count_flops,
-    profile_cli,
-    projections,
-)
+from navsim_wajepa.eval.counters import LiveTensorBytes, count_flops
+from navsim_wajepa.eval.profile import NAVTRAIN_SAMPLES, profile_cli, projections
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -32,6 +27,26 @@ def test_flops_are_counted_for_linear_layers_and_for_cpu_attention():
     assert counted["attention"] == counted["total"] == 4 * 1 * 2 * 16 * 16 * 8  # QK^T and AV, 2 FLOPs per MAC
 
 
+@pytest.mark.parametrize("checkpointing", [False, True])
+def test_backward_and_recomputed_flops_count_to_the_component_that_ran_them(make_agent_config, checkpointing):
+    from navsim_wajepa.agent.agent import WAJEPAAgent
+    from navsim_wajepa.devkit import TrajectorySampling
+    from navsim_wajepa.eval.profile import components_of, random_inputs
+
+    cfg = make_agent_config(activation_checkpointing=checkpointing)
+    agent = WAJEPAAgent(TrajectorySampling(time_horizon=4, interval_length=0.5), cfg).train()
+    data = random_inputs(cfg, 1, torch.device("cpu"), torch.Generator().manual_seed(0))
+    components = components_of(agent.model)
+    forward = count_flops(lambda: agent.compute_loss(data, data, agent.forward(data)), components)["by_module"]
+    step = count_flops(lambda: agent.compute_loss(data, data, agent.forward(data)).backward(), components)
+    by = step["by_module"]
+    assert sum(by.values()) == pytest.approx(step["total"]) and by.get("other", 0.0) < 0.01 * step["total"]
+    assert by["EMA target encoder"] == forward["EMA target encoder"]  # no gradient: forward only
+    # backward is about twice the forward; recomputing the blocks adds about one forward more
+    low = 3.0 if checkpointing else 2.0
+    assert by["predictor"] > low * forward["predictor"] and by["online encoder"] > (low - 0.5) * forward["online encoder"]
+
+
 def test_profile_tiny_measures_the_three_parts_and_projects_gpu_hours(tmp_path, capsys):
     out = tmp_path / "profile.json"
     assert profile_cli(["--tiny", "--json", str(out)]) == 0
@@ -42,9 +57,10 @@ def test_profile_tiny_measures_the_three_parts_and_projects_gpu_hours(tmp_path, 
     assert set(parts) == {"stage2_train_step", "stage1_train_step", "sampling_10_seeds_one_scene"}
     for part in parts.values():
         assert part["flops"] > 0 and part["attention_flops"] > 0 and part["seconds"] > 0 and part["mfu"] is None
-        assert "JointPredictor" in part["flops_by_module"]
+        assert "predictor" in part["flops_by_component"]
+        assert sum(part["flops_by_component"].values()) == pytest.approx(part["flops"])
     stage2 = parts["stage2_train_step"]
-    assert {"MultiViewEncoder", "VJEPA2Encoder"} <= set(stage2["flops_by_module"])  # online and EMA target encoders
+    assert {"online encoder", "EMA target encoder"} <= set(stage2["flops_by_component"])
     assert set(result["parameters"]["optimiser_groups"]) == {"encoder", "scene_projector", "predictor"}
     projected = result["projections"]
     expected = NAVTRAIN_SAMPLES * stage2["flops"] / (989e12 * 0.4) / 3600
@@ -77,6 +93,7 @@ def test_gpu_check_script_runs_on_the_cpu_with_the_tiny_config(tmp_path):
     report = json.loads((out / "gpu_check.json").read_text())
     assert set(report["profile"]) == {"1", "2", "4"} and report["seeds"]["seeds"] == 10
     assert report["jpeg"]["within_jpeg_tolerance"] is True
+    assert set(report["checkpointing"]["settings"]) == {"off", "encoder", "predictor", "both"}
     assert "SDPA under bf16" in (out / "gpu_check.md").read_text()
 
 

@@ -6,6 +6,8 @@ same code path on the CPU for the tests):
 3. 10 seeds sampled as one batch against 10 single-seed passes, on the same inputs;
 4. the ``jpeg`` training cache decoded on the GPU (nvJPEG via torchvision) against the CPU path, within
    JPEG tolerance;
+5. activation checkpointing off, in the encoder, in the predictor, in both: the activations held for the
+   backward pass and the step time (``checkpointing.checkpointing_savings``);
 
 all written to ``OUT/gpu_check.json`` and ``OUT/gpu_check.md``.
 """
@@ -23,6 +25,8 @@ from typing import Any, Dict, List, Optional
 import torch
 
 from ..fileio import atomic_write_text
+from .checkpointing import checkpointing_savings
+from .checkpointing import format_table as checkpointing_table
 from .profile import profile_config, random_inputs, seconds, tiny_overrides
 
 SDPA_KERNEL_NAMES = {"flash": "flash", "efficient": "mem_efficient", "cudnn": "cudnn", "math": "math"}
@@ -106,6 +110,11 @@ def run_checks(out: Path, tiny: bool, batches: List[int], device: Optional[str] 
             torch.cuda.empty_cache()
     report["seeds"] = seeds_batched_vs_single(overrides, dev)
     report["jpeg"] = jpeg_gpu_vs_cpu(dev, size=overrides.get("image_size", (256, 512)))
+    try:
+        report["checkpointing"] = checkpointing_savings(overrides, dev)
+    except torch.cuda.OutOfMemoryError as error:
+        report["checkpointing"] = {"out_of_memory": str(error).splitlines()[0], "settings": {}}
+        torch.cuda.empty_cache()
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "gpu_check.json", json.dumps(report, indent=1, default=str) + "\n")
     atomic_write_text(out / "gpu_check.md", format_markdown(report))
@@ -132,7 +141,11 @@ def format_markdown(report: Dict[str, Any]) -> str:
                   f"(batched costs {s['batched_over_one_by_one']:.2f}x the one-by-one time)", "",
               f"JPEG cache decode on the device ({j['device_decoder']}) vs the CPU: mean |diff| {j['mean_abs_diff']:.3f}, "
               f"99.9th percentile {j['p999_abs_diff']:.0f}, max {j['max_abs_diff']:.0f} grey levels; within JPEG tolerance: "
-              f"{j['within_jpeg_tolerance']}"]
+              f"{j['within_jpeg_tolerance']}", "",
+              "Activation checkpointing, one Stage-2 forward + backward pass at batch 1:", "",
+              checkpointing_table(report["checkpointing"]["settings"])]
+    if "out_of_memory" in report["checkpointing"]:
+        lines.append(f"(stopped: {report['checkpointing']['out_of_memory']})")
     return "\n".join(lines) + "\n"
 
 

@@ -7,8 +7,9 @@ For any agent config (default: the paper's ``wa_jepa_agent``; ``key=value`` over
 - one Stage-1 step (``WAJEPA.stage1_loss`` + backward + AdamW step);
 - one 10-seed sampling pass for one scene (``sample_trajectories``: encoder once, 4 steps, seeds batched).
 
-Per part it reports FLOPs (``torch.utils.flop_counter.FlopCounterMode``: total, per top-level module
-(encoder, target encoder, predictor) and in attention), peak memory (``max_memory_allocated`` on CUDA;
+Per part it reports FLOPs (torch's operator formulas, counted by ``counters.count_flops``: total, per
+component (online encoder, EMA target encoder, predictor; forward, backward and recomputation alike) and in
+attention), peak memory (``max_memory_allocated`` on CUDA;
 the process's peak resident set on the CPU, reset per part through ``/proc/self/clear_refs``), wall
 time, and on a GPU the model FLOPs utilisation against the device's dense bf16 peak. From those it
 projects GPU-hours at a given MFU::
@@ -33,8 +34,8 @@ from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional, Sequence
 
 import torch
-from torch.utils._python_dispatch import TorchDispatchMode
-from torch.utils._pytree import tree_leaves
+
+from .counters import count_flops
 
 # Dense (no sparsity) bf16 tensor-core peaks in TFLOP/s, from the vendors' data sheets.
 BF16_PEAK_TFLOPS: Dict[str, float] = {
@@ -54,7 +55,7 @@ class PartCost:
     name: str
     batch: int
     flops: float
-    flops_by_module: Dict[str, float]
+    flops_by_component: Dict[str, float]
     attention_flops: float
     seconds: float
     peak_memory_bytes: int
@@ -112,83 +113,6 @@ def _peak(device: torch.device) -> int:
     return _resident_peak()
 
 
-def _register_cpu_attention_flops() -> None:
-    """torch counts the CUDA SDPA kernels but not the CPU one, which would leave attention out of
-    every CPU figure: count it with torch's own SDPA formulas."""
-    from torch.utils import flop_counter
-
-    aten = torch.ops.aten
-    forward = getattr(aten, "_scaled_dot_product_flash_attention_for_cpu", None)
-    backward = getattr(aten, "_scaled_dot_product_flash_attention_for_cpu_backward", None)
-    if forward is not None and forward not in flop_counter.flop_registry:
-        @flop_counter.register_flop_formula(forward)
-        def _cpu_sdpa(query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs):
-            return flop_counter.sdpa_flop_count(query_shape, key_shape, value_shape)
-    if backward is not None and backward not in flop_counter.flop_registry:
-        @flop_counter.register_flop_formula(backward)
-        def _cpu_sdpa_backward(grad_out_shape, query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs):
-            return flop_counter.sdpa_backward_flop_count(grad_out_shape, query_shape, key_shape, value_shape)
-
-
-def count_flops(fn: Callable[[], Any]) -> Dict[str, Any]:
-    """FLOPs of one call of ``fn``: total, per top-level module called (the online encoder, the EMA
-    target encoder and the predictor are called one by one, so they are the roots, named by class), and
-    in attention (every SDPA kernel, forward and backward)."""
-    from torch.utils.flop_counter import FlopCounterMode
-
-    _register_cpu_attention_flops()
-    with FlopCounterMode(display=False) as counter:
-        fn()
-    counts = counter.get_flop_counts()
-    by_module = {name: float(sum(ops.values())) for name, ops in counts.items() if name != "Global" and "." not in name}
-    attention = sum(float(v) for op, v in counts.get("Global", {}).items() if "attention" in str(op))
-    return {"total": float(counter.get_total_flops()), "by_module": by_module, "attention": attention}
-
-
-class LiveTensorBytes(TorchDispatchMode):
-    """Bytes of the tensor storages allocated while the mode is on and still alive, and their peak: on any
-    device, without the allocator's caching or fragmentation. An operator's output is an allocation when its
-    schema says it aliases nothing (views and in-place results reuse a storage: not counted, so neither
-    are the weights and the inputs). ``live`` read between the forward and the backward pass is what
-    autograd holds for the backward: the activation memory that activation checkpointing trades for
-    recomputation."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.live = 0
-        self.peak = 0
-        self._tracked: Dict[int, Any] = {}
-
-    def _release(self, key: int, nbytes: int) -> None:
-        if self._tracked.pop(key, None) is not None:
-            self.live -= nbytes
-
-    def _track(self, tensor: torch.Tensor) -> None:
-        import weakref
-        from functools import partial
-
-        storage = tensor.untyped_storage()
-        key, nbytes = id(storage), storage.nbytes()
-        if key in self._tracked or nbytes == 0:
-            return
-        # torch keeps a storage's Python object alive while any tensor uses the storage, so the callback
-        # runs when the memory is freed.
-        self._tracked[key] = weakref.ref(storage, partial(lambda k, n, _: self._release(k, n), key, nbytes))
-        self.live += nbytes
-        self.peak = max(self.peak, self.live)
-
-    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-        out = func(*args, **(kwargs or {}))
-        returns = func._schema.returns
-        values = out if isinstance(out, (tuple, list)) and len(returns) > 1 else (out,)
-        for ret, value in zip(returns, values):
-            if ret.alias_info is None:
-                for item in tree_leaves(value):
-                    if isinstance(item, torch.Tensor) and item.device.type != "meta":
-                        self._track(item)
-        return out
-
-
 def seconds(fn: Callable[[], Any], device: torch.device) -> float:
     """Wall time of one call of ``fn``, with the device synchronised before and after."""
     if device.type == "cuda":
@@ -214,19 +138,28 @@ def random_inputs(cfg, batch: int, device: torch.device, generator: torch.Genera
     return {k: v.to(device) for k, v in {**features, **targets}.items()}
 
 
+def components_of(model) -> Dict[str, torch.nn.Module]:
+    """The parts a WA-JEPA's FLOPs are counted to: the online encoder, the EMA target encoder (when built)
+    and the predictor (scene projector included); the rest (losses, wrappers) is ``other``."""
+    named = {"online encoder": model.encoder.backbone, "EMA target encoder": model.target_encoder,
+             "predictor": model.predictor}
+    return {name: module for name, module in named.items() if module is not None}
+
+
 def _measure(name: str, batch: int, step: Callable[[], Any], device: torch.device, peak_tflops: Optional[float],
-             warmup: Any, baseline: int) -> PartCost:
+             warmup: Any, baseline: int, components: Dict[str, torch.nn.Module]) -> PartCost:
     """``baseline``: on the CPU, the resident set before any model existed (the Python and torch
     runtime), subtracted from the part's peak. ``warmup``: True (3 passes: FLOP count, warm-up, timed),
     False (2: FLOP count, timed), or "single" (1: the FLOP-counting pass is also the timed one; its time
-    includes FlopCounterMode's per-operator overhead, small beside full-size matrix products)."""
+    includes the FLOP counter's per-operator overhead, small beside full-size matrix products).
+    ``components``: what the FLOPs are counted to (``components_of``)."""
     if warmup == "single":
         counted: Dict[str, Any] = {}
         _reset_peak(device)
-        elapsed = seconds(lambda: counted.update(count_flops(step)), device)
+        elapsed = seconds(lambda: counted.update(count_flops(step, components)), device)
         flops = counted
     else:
-        flops = count_flops(step)  # also the warm-up of kernels and allocator
+        flops = count_flops(step, components)  # also the warm-up of kernels and allocator
         if warmup:
             step()
         _reset_peak(device)
@@ -294,7 +227,8 @@ def _profile_agent(cfg, data: Dict[str, torch.Tensor], seeds: int, dev: torch.de
         if target is not None:
             agent.model.update_target_encoder(cfg.ema_momentum_start)
 
-    stage2 = _measure("stage2_train_step", data["cameras"].shape[0], stage2_step, dev, peak, warmup, baseline)
+    stage2 = _measure("stage2_train_step", data["cameras"].shape[0], stage2_step, dev, peak, warmup, baseline,
+                      components_of(agent.model))
     trainable = [p for p in agent.parameters() if p.requires_grad]
     fixed = {"parameters": _bytes(trainable), "gradients": _bytes(trainable),
              "adamw_state": 2 * _bytes(trainable), "ema_target_encoder": _bytes(list(target.parameters())) if target else 0}
@@ -316,7 +250,8 @@ def _profile_agent(cfg, data: Dict[str, torch.Tensor], seeds: int, dev: torch.de
     def sampling_pass():
         agent.sample_trajectories(one_scene, list(range(seeds)))
 
-    sampling = _measure(f"sampling_{seeds}_seeds_one_scene", 1, sampling_pass, dev, peak, warmup, baseline)
+    sampling = _measure(f"sampling_{seeds}_seeds_one_scene", 1, sampling_pass, dev, peak, warmup, baseline,
+                        components_of(agent.model))
     return stage2, sampling, parameters
 
 
@@ -338,7 +273,8 @@ def _profile_stage1(cfg, data: Dict[str, torch.Tensor], dev: torch.device, peak:
         loss.backward()
         optimizer.step()
 
-    return _measure("stage1_train_step", data["cameras"].shape[0], stage1_step, dev, peak, warmup, baseline)
+    return _measure("stage1_train_step", data["cameras"].shape[0], stage1_step, dev, peak, warmup, baseline,
+                    components_of(model))
 
 
 def profile_config(overrides: Dict[str, Any], batch: int = 1, seeds: int = 10, device: str = "cpu",
@@ -443,11 +379,11 @@ def format_report(result: Dict[str, Any], projected: Dict[str, Any]) -> str:
              + ", ".join(f"{k} {v / 1e6:.1f}M" for k, v in result["parameters"]["optimiser_groups"].items())
              + f"; EMA target encoder {result['parameters']['ema_target_encoder'] / 1e6:.1f}M; total "
              f"{result['parameters']['total'] / 1e6:.1f}M", "",
-             "| part | batch | FLOPs | per sample | by module (MultiViewEncoder: online encoder; VJEPA2Encoder alone: "
-             "EMA target) | in attention | time [s] | peak memory | MFU |",
+             "| part | batch | FLOPs | per sample | by component (forward, backward and recomputation) | in attention "
+             "| time [s] | peak memory | MFU |",
              "|---|---|---|---|---|---|---|---|---|"]
     for p in result["parts"]:
-        modules = ", ".join(f"{k} {_human(v, 'FLOP')}" for k, v in sorted(p["flops_by_module"].items(), key=lambda kv: -kv[1]))
+        modules = ", ".join(f"{k} {_human(v, 'FLOP')}" for k, v in sorted(p["flops_by_component"].items(), key=lambda kv: -kv[1]))
         mfu = f"{100 * p['mfu']:.1f}%" if p["mfu"] is not None else "–"
         lines.append(f"| {p['name']} | {p['batch']} | {_human(p['flops'], 'FLOP')} | {_human(p['flops'] / p['batch'], 'FLOP')} | "
                      f"{modules} | {_human(p['attention_flops'], 'FLOP')} | {p['seconds']:.2f} | "
