@@ -37,9 +37,9 @@ def test_backward_and_recomputed_flops_count_to_the_component_that_ran_them(make
     agent = WAJEPAAgent(TrajectorySampling(time_horizon=4, interval_length=0.5), cfg).train()
     data = random_inputs(cfg, 1, torch.device("cpu"), torch.Generator().manual_seed(0))
     components = components_of(agent.model)
-    forward = count_flops(lambda: agent.compute_loss(data, data, agent.forward(data)), components)["by_module"]
+    forward = count_flops(lambda: agent.compute_loss(data, data, agent.forward(data)), components)["by_component"]
     step = count_flops(lambda: agent.compute_loss(data, data, agent.forward(data)).backward(), components)
-    by = step["by_module"]
+    by = step["by_component"]
     assert sum(by.values()) == pytest.approx(step["total"]) and by.get("other", 0.0) < 0.01 * step["total"]
     assert by["EMA target encoder"] == forward["EMA target encoder"]  # no gradient: forward only
     # backward is about twice the forward; recomputing the blocks adds about one forward more

@@ -11,13 +11,12 @@ the command; ``scripts/gpu_check.sh`` runs it on a GPU.
 
 from __future__ import annotations
 
-import time
 from typing import Any, Callable, Dict, Optional, Sequence, Tuple
 
 import torch
 
 from .counters import LiveTensorBytes
-from .profile import random_inputs
+from .profile import autocast_for, build_agent, random_inputs, seconds
 
 SETTINGS: Dict[str, Tuple[bool, bool]] = {  # name: (encoder, predictor) checkpointed
     "off": (False, False), "encoder": (True, False), "predictor": (False, True), "both": (True, True),
@@ -39,21 +38,20 @@ def measure_pass(agent, data: Dict[str, torch.Tensor], device: torch.device,
                  autocast_dtype: Optional[str]) -> Dict[str, float]:
     """One forward + loss + backward pass, under the agent's CUDA autocast dtype as in training: bytes held
     for the backward, peak bytes allocated, seconds."""
+    tracked = LiveTensorBytes()
+    held: Dict[str, int] = {}
+
+    def forward_backward() -> None:
+        with tracked:
+            with autocast_for(device, autocast_dtype):
+                loss = agent.compute_loss(data, data, agent.forward(data))
+            held["bytes"] = tracked.live
+            loss.backward()
+
     agent.zero_grad(set_to_none=True)
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-    start = time.perf_counter()
-    with LiveTensorBytes() as tracked:
-        with torch.autocast("cuda", dtype=getattr(torch, autocast_dtype or "float32"),
-                            enabled=device.type == "cuda" and autocast_dtype is not None):
-            loss = agent.compute_loss(data, data, agent.forward(data))
-        held = tracked.live
-        loss.backward()
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-    elapsed = time.perf_counter() - start
+    elapsed = seconds(forward_backward, device)
     agent.zero_grad(set_to_none=True)
-    return {"activation_bytes": held, "peak_allocated_bytes": tracked.peak, "seconds": elapsed}
+    return {"activation_bytes": held["bytes"], "peak_allocated_bytes": tracked.peak, "seconds": elapsed}
 
 
 def checkpointing_savings(overrides: Dict[str, Any], device: torch.device, batch: int = 1,
@@ -61,17 +59,14 @@ def checkpointing_savings(overrides: Dict[str, Any], device: torch.device, batch
                           on_setting: Optional[Callable[[Dict[str, Any]], None]] = None) -> Dict[str, Any]:
     """Measure ``settings`` (names of ``SETTINGS``) on one agent built from ``overrides``; ``warmup`` untimed
     passes first. ``on_setting(partial result)`` after each setting (to save what a stopped run measured)."""
-    from ..agent.agent import WAJEPAAgent
     from ..agent.config import WAJEPAAgentConfig
-    from ..devkit import TrajectorySampling
 
     unknown = sorted(set(settings) - set(SETTINGS))
     if unknown or not settings:
         raise ValueError(f"checkpointing settings: got {list(settings)}; expected names from {list(SETTINGS)}")
     cfg = WAJEPAAgentConfig(**overrides)
     torch.manual_seed(0)
-    agent = WAJEPAAgent(TrajectorySampling(time_horizon=4, interval_length=0.5), cfg).to(device)
-    agent.train()
+    agent = build_agent(cfg, device).train()
     data = random_inputs(cfg, batch, device, torch.Generator().manual_seed(0))
     result: Dict[str, Any] = {
         "device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",

@@ -134,7 +134,7 @@ def count_flops(fn: Callable[[], Any], components: Optional[Mapping[str, torch.n
             fn()
     finally:
         counter.remove_hooks()
-    return {"total": counter.total, "by_module": dict(counter.by_component), "attention": counter.attention}
+    return {"total": counter.total, "by_component": dict(counter.by_component), "attention": counter.attention}
 
 
 class LiveTensorBytes(TorchDispatchMode):

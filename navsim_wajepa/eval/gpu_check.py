@@ -27,7 +27,7 @@ import torch
 from ..fileio import atomic_write_text
 from .checkpointing import checkpointing_savings
 from .checkpointing import format_table as checkpointing_table
-from .profile import profile_config, random_inputs, seconds, tiny_overrides
+from .profile import build_agent, profile_config, random_inputs, seconds, tiny_overrides
 
 SDPA_KERNEL_NAMES = {"flash": "flash", "efficient": "mem_efficient", "cudnn": "cudnn", "math": "math"}
 
@@ -54,12 +54,10 @@ def sdpa_backend(device: torch.device, dtype: torch.dtype = torch.bfloat16, toke
 
 def seeds_batched_vs_single(overrides: Dict[str, Any], device: torch.device, seeds: int = 10, repeat: int = 3) -> Dict[str, Any]:
     """Median time of ``seeds`` seeds as one batch and of ``seeds`` one-seed passes, one scene."""
-    from ..agent.agent import WAJEPAAgent
     from ..agent.config import WAJEPAAgentConfig
-    from ..devkit import TrajectorySampling
 
     cfg = WAJEPAAgentConfig(**overrides)
-    agent = WAJEPAAgent(TrajectorySampling(time_horizon=4, interval_length=0.5), cfg).to(device).eval()
+    agent = build_agent(cfg, device).eval()
     features = random_inputs(cfg, 1, device, torch.Generator().manual_seed(0))
 
     def timed(fn) -> float:

@@ -169,7 +169,7 @@ def _measure(name: str, batch: int, step: Callable[[], Any], device: torch.devic
     peak = max(0, _peak(device) - (baseline if device.type != "cuda" else 0))
     mfu = flops["total"] / elapsed / (peak_tflops * 1e12) if peak_tflops else None
     kind = "cuda max_memory_allocated" if device.type == "cuda" else "cpu peak resident set over the runtime's"
-    return PartCost(name, batch, flops["total"], flops["by_module"], flops["attention"], elapsed, peak, kind, mfu)
+    return PartCost(name, batch, flops["total"], flops["by_component"], flops["attention"], elapsed, peak, kind, mfu)
 
 
 def _release_memory(device: torch.device) -> None:
@@ -193,11 +193,19 @@ def _bytes(params: Sequence[torch.nn.Parameter]) -> int:
     return int(sum(p.numel() * p.element_size() for p in params))
 
 
-def _autocast(device: torch.device, dtype: Optional[str]):
+def autocast_for(device: torch.device, dtype: Optional[str]):
     """What Lightning's precision=bf16-mixed does on a GPU; nothing on the CPU."""
     if device.type != "cuda" or dtype is None:
         return contextlib.nullcontext()
     return torch.autocast("cuda", dtype=getattr(torch, dtype))
+
+
+def build_agent(cfg, device: torch.device):
+    """The agent of ``cfg`` on ``device``, with NAVSIM's default trajectory sampling (8 poses at 0.5 s)."""
+    from ..agent.agent import WAJEPAAgent
+    from ..devkit import TrajectorySampling
+
+    return WAJEPAAgent(TrajectorySampling(time_horizon=4, interval_length=0.5), cfg).to(device)
 
 
 def _profile_agent(cfg, data: Dict[str, torch.Tensor], seeds: int, dev: torch.device, peak: Optional[float],
@@ -206,10 +214,7 @@ def _profile_agent(cfg, data: Dict[str, torch.Tensor], seeds: int, dev: torch.de
     Returns (stage-2 cost, sampling cost or None without ``sample``, parameter counts); the agent is freed
     on return, so that on a
     24 GB machine the full-size Stage-1 model and its optimiser never sit beside the Stage-2 ones."""
-    from ..agent.agent import WAJEPAAgent
-    from ..devkit import TrajectorySampling
-
-    agent = WAJEPAAgent(TrajectorySampling(time_horizon=4, interval_length=0.5), cfg).to(dev)
+    agent = build_agent(cfg, dev)
     optimizer = agent.get_optimizers()["optimizer"]
     groups: Dict[str, int] = {}
     for group in optimizer.param_groups:  # decay and no-decay halves of the paper's three learning-rate groups
@@ -220,7 +225,7 @@ def _profile_agent(cfg, data: Dict[str, torch.Tensor], seeds: int, dev: torch.de
     def stage2_step():
         agent.train()
         optimizer.zero_grad(set_to_none=True)
-        with _autocast(dev, cfg.autocast_dtype):
+        with autocast_for(dev, cfg.autocast_dtype):
             loss = agent.compute_loss(data, data, agent.forward(data))
         loss.backward()
         optimizer.step()
@@ -267,7 +272,7 @@ def _profile_stage1(cfg, data: Dict[str, torch.Tensor], dev: torch.device, peak:
 
     def stage1_step():
         optimizer.zero_grad(set_to_none=True)
-        with _autocast(dev, cfg.autocast_dtype):
+        with autocast_for(dev, cfg.autocast_dtype):
             loss, _ = model.stage1_loss(data["cameras"], data["future_cameras"],
                                         generator=torch.Generator(device=dev).manual_seed(0))
         loss.backward()
