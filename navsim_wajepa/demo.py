@@ -92,14 +92,14 @@ def run_demo(out_dir: Path, settings: DemoSettings, seed: int = 0, progress: boo
     out_dir = Path(out_dir)
     started = time.time()
     study = settings.study_settings(seed)
-    runner = StudyRunner(out_dir, study, progress)
+    # A rerun with the same settings reads the cells it already measured back; other settings are refused.
+    runner = StudyRunner(out_dir, study, progress, resume=True)
     results = runner.run()
 
     # Temporal representation metrics: the flow Stage 1 of WA-JEPA against the regression ablation.
     t = time.time()
     flow = runner.stage1[f"{stage1_name({})}/seed_{seed}"]
-    regression = run_stage1(runner.root, out_dir / "runs" / "stage1_regression" / f"seed_{seed}", study,
-                            {"future_objective": "regression"}, seed)
+    regression = _regression_stage1(runner, study, seed)
     clips = _held_out_clips(runner.root, study.image_size)
     temporal = {"flow": _temporal(flow["checkpoint"], clips), "regression": _temporal(regression["checkpoint"], clips)}
     results["timings_s"]["temporal_metrics"] = round(time.time() - t, 1)
@@ -125,6 +125,18 @@ def run_demo(out_dir: Path, settings: DemoSettings, seed: int = 0, progress: boo
     atomic_write_text(out_dir / "results.json", json.dumps(results, indent=1, default=study_report.json_default) + "\n")
     atomic_write_text(out_dir / "results.md", results["table"] + "\n")
     return results
+
+
+def _regression_stage1(runner: StudyRunner, study: StudySettings, seed: int) -> Dict[str, Any]:
+    """The regression ablation's Stage 1 (for the temporal metrics), as a cell of the demo's study."""
+    overrides = {"future_objective": "regression"}
+    name = f"stage1_{stage1_name(overrides)}/seed_{seed}"
+    if not runner.store.is_done(name):
+        started = time.time()
+        result = run_stage1(runner.root, runner.store.start(name), study, overrides, seed)
+        runner.store.finish(name, {"kind": "stage1", "seed": seed, "checkpoint": result["checkpoint"],
+                                   "losses": result["losses"], "wall_s": round(time.time() - started, 1)})
+    return runner.store.read(name)
 
 
 def _seed_value(runner: StudyRunner, key: str, training_seed: int, sampling_index: int) -> float:

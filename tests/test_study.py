@@ -73,10 +73,13 @@ def test_every_planner_is_one_switch_of_the_paper_recipe():
 
 
 @pytest.fixture(scope="module")
-def quick_study(tmp_path_factory):
+def quick_study(tmp_path_factory, quick_world):
+    import shutil
+
     from navsim_wajepa.study.main import study_cli
 
     out = tmp_path_factory.mktemp("study")
+    shutil.copytree(quick_world, out / "world")  # the quick world, written once per session
     assert study_cli(["--quick", "--out", str(out), "--no-progress"]) == 0
     return out
 

@@ -9,6 +9,8 @@
 
 from __future__ import annotations
 
+from typing import Callable, Optional, Sequence
+
 import torch
 from torch import Tensor, nn
 
@@ -38,18 +40,27 @@ class EgoStatusMLP(nn.Module):
 
 
 def train_ego_mlp(ego_states: Tensor, trajectories: Tensor, steps: int = 500, lr: float = 1e-3,
-                  hidden: int = 256, seed: int = 0, batch_size: int = 64) -> EgoStatusMLP:
+                  hidden: int = 256, seed: int = 0, batch_size: int = 64,
+                  at_steps: Sequence[int] = (), on_step: Optional[Callable[[int, EgoStatusMLP], None]] = None) -> EgoStatusMLP:
     """Fit the ego-status MLP with an L1 loss (as NAVSIM's baseline) on ``ego_states [N, D]`` (NAVSIM:
-    the 8-dim status; any width is accepted) and ``trajectories [N, 8, 3]``."""
+    the 8-dim status; any width is accepted) and ``trajectories [N, 8, 3]``. ``on_step(step, model)``
+    is called after each optimiser step listed in ``at_steps`` (learning curves); it must not train."""
     g = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)
     model = EgoStatusMLP(hidden=hidden, state_dim=int(ego_states.shape[-1]))
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     n = ego_states.shape[0]
-    for _ in range(steps):
+    at = set(int(s) for s in at_steps)
+    for step in range(1, steps + 1):
         idx = torch.randint(0, n, (min(batch_size, n),), generator=g)
         loss = (model(ego_states[idx]) - trajectories[idx].float()).abs().mean()
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"ego-status MLP: non-finite L1 loss {loss.item()} at step {step} (seed {seed})")
         opt.zero_grad()
         loss.backward()
         opt.step()
+        if on_step is not None and step in at:
+            with torch.no_grad():
+                on_step(step, model.eval())
+            model.train()
     return model.eval()

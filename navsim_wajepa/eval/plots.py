@@ -145,3 +145,38 @@ def plot_group_bars(path: Path, summary: Dict[str, Dict[str, Dict[str, Optional[
     ax.legend(fontsize=7, ncol=2)
     ax.set_title(f"{ylabel} per situation (held-out logs; bars: 95% t-interval over training seeds)")
     return _save(fig, path)
+
+
+def plot_learning_curves(path: Path, curves: Dict[str, Dict], panels: Sequence[str],
+                         constants: Optional[Dict[str, Dict[str, float]]] = None, ylabel: str = "ADE [m]") -> Path:
+    """Held-out metric against training samples, one panel per scene group: per planner the mean over
+    training seeds with its 95% t-interval as a band (``curves[label] = {"samples": [...], "groups":
+    {group: [seed statistics or None per point]}}``); ``constants[label][group]``: a horizontal line
+    (an untrained planner such as constant velocity)."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4.2), squeeze=False)
+    for ax, group in zip(axes[0], panels):
+        for label, curve in curves.items():
+            rows = curve["groups"].get(group) or []
+            points = [(x, r) for x, r in zip(curve["samples"], rows) if r is not None]
+            if not points:
+                continue
+            x = np.array([p[0] for p in points], dtype=np.float64)
+            mean = np.array([p[1]["mean"] for p in points])
+            line, = ax.plot(x, mean, marker="o", markersize=3, label=label)
+            low = np.array([p[1]["ci95_low"] for p in points], dtype=np.float64)
+            high = np.array([p[1]["ci95_high"] for p in points], dtype=np.float64)
+            if np.all(np.isfinite(low)):
+                ax.fill_between(x, low, high, color=line.get_color(), alpha=0.2)
+        for label, values in (constants or {}).items():
+            if values.get(group) is not None:
+                ax.axhline(values[group], color="grey", linestyle="--", linewidth=1, label=label)
+        ax.set_xscale("log")
+        ax.xaxis.set_minor_formatter(plt.NullFormatter())  # label the decades only
+        ax.set_xlabel("training samples")
+        ax.set_ylabel(ylabel)
+        ax.set_title(f"{group} scenes (held-out logs)")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle("Learning curves: held-out metric against training samples (bands: 95% t-interval over training seeds)")
+    return _save(fig, path)

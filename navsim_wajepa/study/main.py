@@ -5,22 +5,26 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
 import torch
 
+from .cells import StudyStateError
+from .curves import curve_steps
 from .protocol import PLANNER_KEYS, StudySettings, planner
 from .run import StudyRunner
 
 
 def run_study(out_dir: Path, settings: StudySettings, progress: bool = True, pdms: bool = False,
-              pdms_seeds: Optional[Sequence[int]] = None) -> Dict[str, Any]:
+              pdms_seeds: Optional[Sequence[int]] = None, resume: bool = False, jobs: int = 1,
+              keep_curve_checkpoints: bool = False) -> Dict[str, Any]:
     """The whole study; writes its outputs into ``out_dir`` and returns the results dict."""
     from . import report
 
-    runner = StudyRunner(out_dir, settings, progress)
+    runner = StudyRunner(out_dir, settings, progress, resume=resume, jobs=jobs, keep_curve_checkpoints=keep_curve_checkpoints)
     results = runner.run()
     if pdms:
         from .pdms import score_planners
@@ -41,11 +45,38 @@ def study_cli(argv: Optional[List[str]] = None) -> int:
     parser.add_argument("--training-seeds", default=None, help="comma-separated training seeds (default 0,1,2; quick 0,1)")
     parser.add_argument("--pdms", action="store_true", help="also score with NAVSIM's own scorer (needs the NAVSIM devkit)")
     parser.add_argument("--pdms-seeds", default=None, help="sampling seeds scored by NAVSIM (default: all sampling seeds)")
-    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: the CPU count, at most 4)")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads in all (default: the CPU count, at most 4)")
+    parser.add_argument("--jobs", type=int, default=1,
+                        help="cells run at a time, each in its own process with threads/jobs torch threads (default 1)")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue the study in --out: done cells are kept, interrupted ones are redone")
+    parser.add_argument("--curve", default=None, metavar="STEPS",
+                        help="learning curve: held-out metrics at these Stage-2 steps, e.g. 250,500,1000,2000")
+    parser.add_argument("--mlp-curve", default=None, metavar="STEPS", help="the MLPs' curve steps (default: --curve's)")
+    parser.add_argument("--keep-curve-checkpoints", action="store_true", help="save a checkpoint at every curve point")
+    for name in ("stage1", "stage2", "mlp"):
+        parser.add_argument(f"--{name}-steps", type=int, default=None, help=f"{name} training budget in optimiser steps")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
-    torch.set_num_threads(args.threads or max(1, min(os.cpu_count() or 1, 4)))
+    threads = args.threads or max(1, min(os.cpu_count() or 1, 4))
+    if threads < 1 or args.jobs < 1:
+        parser.error(f"--threads and --jobs must be positive, got {threads} and {args.jobs}")
+    torch.set_num_threads(threads)
     settings = StudySettings.quick() if args.quick else StudySettings.full()
+    budgets = {f"{n}_steps": getattr(args, f"{n}_steps") for n in ("stage1", "stage2", "mlp")}
+    if any(v is not None and v < 1 for v in budgets.values()):
+        parser.error(f"--stage1-steps, --stage2-steps and --mlp-steps must be positive, got {budgets}")
+    try:
+        curves = {}
+        if args.curve:
+            curves["curve"] = curve_steps(args.curve)
+        mlp_text = args.mlp_curve or args.curve
+        if mlp_text:
+            mlp_budget = budgets["mlp_steps"] or settings.mlp_steps
+            curves["mlp_curve"] = tuple(s for s in curve_steps(mlp_text) if args.mlp_curve or s <= mlp_budget)
+        settings = settings.with_overrides(**{k: v for k, v in budgets.items() if v is not None}, **curves)
+    except ValueError as error:
+        parser.error(str(error))
     keys = tuple(k for k in args.planners.split(",") if k)
     for k in keys:
         planner(k)  # a clear error for an unknown name
@@ -58,7 +89,12 @@ def study_cli(argv: Optional[List[str]] = None) -> int:
         if not HAVE_NAVSIM:
             parser.error("--pdms needs the NAVSIM devkit (see the README's install section); without it, leave --pdms out")
     pdms_seeds = tuple(int(v) for v in args.pdms_seeds.split(",")) if args.pdms_seeds else None
-    results = run_study(args.out, settings, progress=not args.no_progress, pdms=args.pdms, pdms_seeds=pdms_seeds)
+    try:
+        results = run_study(args.out, settings, progress=not args.no_progress, pdms=args.pdms, pdms_seeds=pdms_seeds,
+                            resume=args.resume, jobs=args.jobs, keep_curve_checkpoints=args.keep_curve_checkpoints)
+    except StudyStateError as error:
+        print(f"wajepa study: {error}", file=sys.stderr)
+        return 2
     print()
     print(results["table"])
     print()

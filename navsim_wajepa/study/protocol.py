@@ -85,6 +85,12 @@ class StudySettings:
     stage1_steps: int = 150
     stage2_steps: int = 500
     mlp_steps: int = 3000
+    mlp_batch_size: int = 64
+    # learning curves (``--curve``): held-out open-loop metrics at these Stage-2 optimiser steps and at these
+    # MLP steps, sampled with ``curve_seeds`` (the final evaluation uses every sampling seed)
+    curve: Tuple[int, ...] = ()
+    mlp_curve: Tuple[int, ...] = ()
+    curve_seeds: Tuple[int, ...] = (0,)
     planners: Tuple[str, ...] = PLANNER_KEYS
     # the CPU-sized WA-JEPA every variant shares: the tiny preset (a 2-block ViT of width 64, a 2-block
     # predictor of width 64) with learning rates for training from scratch on a CPU, not the paper's
@@ -106,6 +112,13 @@ class StudySettings:
 
     def with_overrides(self, **kwargs: Any) -> StudySettings:
         return replace(self, **kwargs)
+
+    def __post_init__(self) -> None:
+        for name, steps, budget in (("curve", self.curve, self.stage2_steps), ("mlp_curve", self.mlp_curve, self.mlp_steps)):
+            beyond = [s for s in steps if s > budget]
+            if beyond:
+                raise ValueError(f"StudySettings.{name}: steps {beyond} lie beyond the budget of {budget} steps; "
+                                 "raise the budget or drop those curve points")
 
     def to_dict(self) -> Dict[str, Any]:
         from dataclasses import asdict

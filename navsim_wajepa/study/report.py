@@ -61,6 +61,8 @@ def results_table(results: Mapping[str, Any]) -> str:
     for planner in results["planners"].values():
         lines.append(f"| {planner['label']} | {interval_cell(planner['summary']['all']['fde'])} | "
                      f"{interval_cell(planner['summary']['all']['drivable_area_violation_rate'], 3)} |")
+    if results.get("curves"):
+        lines += ["", *curves_table(results)]
     if results.get("pdms"):
         lines += ["", "PDMS, NAVSIM's one-stage scorer on the held-out logs:", "", results["pdms"]["table"]]
     lines += ["", "Goals (lower ADE and collision rate are better):", ""]
@@ -69,6 +71,22 @@ def results_table(results: Mapping[str, Any]) -> str:
         numbers = ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in check["numbers"].items())
         lines.append(f"- {check['goal']}: **{verdict}** ({numbers})")
     return "\n".join(lines)
+
+
+def curves_table(results: Mapping[str, Any], group: str = "all") -> List[str]:
+    """Held-out ADE at every curve point, and whether each training seed's curve has converged."""
+    from .curves import CONVERGED_CHANGE
+
+    seeds = results["settings"]["curve_seeds"]
+    lines = [f"Learning curves: held-out ADE [m] on {group} scenes at each curve point (sampling seeds {seeds}); "
+             f"converged: ADE changed by less than {CONVERGED_CHANGE:.0%} between the last two points.", ""]
+    for key, curve in results["curves"].items():
+        label = results["planners"][key]["label"]
+        cells = [f"{step} steps ({samples} samples): {interval_cell(row)}"
+                 for step, samples, row in zip(curve["steps"], curve["samples"], curve["groups"][group])]
+        verdicts = ", ".join({True: "yes", False: "no", None: "n/a"}[c] for c in curve["converged"])
+        lines.append(f"- {label}: " + "; ".join(cells) + f". Converged (per training seed): {verdicts}")
+    return lines
 
 
 def write_outputs(out_dir: Path, results: Dict[str, Any]) -> None:
@@ -94,6 +112,14 @@ def write_plots(out_dir: Path, results: Mapping[str, Any], runner) -> Dict[str, 
     for metric, name in (("ade", "situation_ade.png"), ("collision_rate", "situation_collisions.png")):
         summary = {results["planners"][k]["label"]: results["planners"][k]["summary"] for k in keys}
         paths[metric] = str(plots.plot_group_bars(out_dir / name, summary, groups, metric, METRIC_LABELS[metric]))
+    if results.get("curves"):
+        curves = {results["planners"][k]["label"]: c for k, c in results["curves"].items()}
+        constants = {}
+        if "cv" in results["planners"]:
+            cv = results["planners"]["cv"]["summary"]
+            constants["constant velocity"] = {g: (cv[g]["ade"] or {}).get("mean") for g in ("vision", "free")}
+        paths["learning_curves"] = str(plots.plot_learning_curves(out_dir / "learning_curves.png", curves, ("vision", "free"),
+                                                                  constants))
     first = runner.settings.training_seeds[0]
     examples = {key: preds[first] for key, preds in runner.predictions.items() if first in preds}
     if "wajepa" in examples:

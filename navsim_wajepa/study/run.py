@@ -9,8 +9,14 @@ situation tag with 95% t-intervals over training seeds (``metrics.py``, ``report
 NAVSIM devkit importable, ``--pdms`` also scores the held-out logs with NAVSIM's own metric caching
 and one-stage scorer (``pdms.py``).
 
-Outputs in ``--out``: ``world/`` (the data), ``runs/`` (checkpoints), ``results.json``,
-``results.md``, ``situation_ade.png``, ``situation_collisions.png``, ``bev_vision_scenes.png``.
+The study is a list of cells (``study_cells``; ``cells.py``): a Stage-1 run, or one planner at one
+training seed. Each cell is computed once, recorded atomically under ``runs/<cell>/``, and read back;
+``--resume`` continues a stopped study and redoes at most the cells that were running; ``--jobs N``
+runs N cells at a time in worker processes. ``--curve`` adds learning-curve points (``curves.py``).
+
+Outputs in ``--out``: ``world/`` (the data), ``runs/`` (the cells: checkpoints, records, predictions),
+``results.json``, ``results.md``, ``situation_ade.png``, ``situation_collisions.png``,
+``bev_vision_scenes.png`` and, with curves, ``learning_curves.png``.
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
+import pytorch_lightning as pl
 import torch
 from tqdm.auto import tqdm
 
@@ -37,6 +44,9 @@ from ..eval import openloop
 from ..eval.baselines import constant_velocity_trajectory, train_ego_mlp
 from ..fileio import atomic_write_text
 from ..train.pretrain import compose_config, run_pretrain
+from ..world import SITUATIONS, VISION_SITUATIONS
+from .cells import CellStore, StudyStateError, settings_fingerprint
+from .curves import CurveRecorder, curve_summary
 from .metrics import goal_checks, group_masks, group_values, over_training_seeds, per_scene_metrics
 from .protocol import Planner, StudySettings, planner
 
@@ -100,7 +110,7 @@ class StudyData:
         boxes, polygons = openloop.scene_geometry(scenes, root, TEST_SPLIT)
         gt = np.stack([np.asarray(s.get_future_trajectory(8).poses, dtype=np.float64) for s in scenes])
         train_tokens = [token for _, token, _ in entries[TRAIN_SPLIT]]
-        shares = {tag: float(np.mean([tags[TRAIN_SPLIT][t]["tag"] == tag for t in train_tokens])) for tag in _tags()}
+        shares = {tag: float(np.mean([tags[TRAIN_SPLIT][t]["tag"] == tag for t in train_tokens])) for tag in SITUATIONS}
         return StudyData(sets[TRAIN_SPLIT], sets[TEST_SPLIT], tokens, [tags[TEST_SPLIT][t]["tag"] for t in tokens],
                          np.array([tags[TEST_SPLIT][t]["responding_now"] for t in tokens]), gt, boxes, polygons, shares)
 
@@ -111,12 +121,6 @@ class StudyData:
             for k in keys:
                 parts[k].append(features[k] if k in features else targets[k])
         return {k: torch.cat(v) for k, v in parts.items()}
-
-
-def _tags():
-    from ..world import SITUATIONS
-
-    return SITUATIONS
 
 
 # ------------------------------------------------------------------------------------ planners
@@ -156,104 +160,237 @@ def sample_test(agent: WAJEPAAgent, data: StudyData, seeds: Sequence[int]) -> np
     return np.transpose(np.concatenate(out), (1, 0, 2, 3)).astype(np.float64)
 
 
-class StudyRunner:
-    """Trains and evaluates every planner of ``settings`` for every training seed."""
+class LossRecorder(pl.Callback):
+    """The training loss of every optimiser step of a Lightning fit."""
 
-    def __init__(self, out_dir: Path, settings: StudySettings, progress: bool = True):
+    def __init__(self):
+        self.losses: List[float] = []
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+        self.losses.append(float(outputs["loss"]) if isinstance(outputs, dict) else float(outputs))
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One unit of the study: a Stage-1 run (``kind="stage1"``) or one planner at one training seed."""
+
+    name: str  # its folder under runs/, e.g. "stage1_paper/seed_0" or "wajepa/seed_0"
+    kind: str  # stage1 | planner
+    planner: str  # the planner key (stage1: the first planner that needs it)
+    seed: int
+    stage1: Optional[str] = None  # planner cells: the Stage-1 cell whose checkpoint initialises them
+
+
+def study_cells(settings: StudySettings) -> List[Cell]:
+    """Every cell of ``settings``, Stage-1 cells first (the planner cells that use them come later)."""
+    stage1: List[Cell] = []
+    planners: List[Cell] = []
+    for seed in settings.training_seeds:
+        for p in (planner(k) for k in settings.planners):
+            if p.kind == "constant_velocity" and seed != settings.training_seeds[0]:
+                continue  # deterministic: evaluated once
+            needs = None
+            if p.stage1 is not None:
+                needs = f"stage1_{stage1_name(p.stage1)}/seed_{seed}"
+                if all(c.name != needs for c in stage1):
+                    stage1.append(Cell(needs, "stage1", p.key, seed))
+            planners.append(Cell(f"{p.key}/seed_{seed}", "planner", p.key, seed, needs))
+    return stage1 + planners
+
+
+class StudyRunner:
+    """Trains and evaluates every planner of ``settings`` for every training seed, one cell at a time
+    (``cells.py``): a done cell is read back, never recomputed, and ``resume`` continues a stopped study."""
+
+    def __init__(self, out_dir: Path, settings: StudySettings, progress: bool = True, resume: bool = False,
+                 jobs: int = 1, keep_curve_checkpoints: bool = False):
         self.out, self.settings, self.progress = Path(out_dir), settings, progress
+        self.resume, self.jobs, self.keep_curve_checkpoints = resume, max(1, int(jobs)), keep_curve_checkpoints
         self.root = self.out / "world"
+        self.store = CellStore(self.out / "runs", settings_fingerprint(settings.to_dict()))
         self.timings: Dict[str, float] = {}
         self.runs: Dict[str, List[Dict[str, Any]]] = {}
         self.predictions: Dict[str, Dict[int, np.ndarray]] = {}  # planner -> training seed -> [S, N, 8, 3]
         self.stage2_losses: Dict[str, List[float]] = {}
-        self.stage1: Dict[str, Dict[str, Any]] = {}  # "<name>/seed_<k>" -> run_pretrain's result (checkpoint, losses)
+        self.stage1: Dict[str, Dict[str, Any]] = {}  # "<name>/seed_<k>" -> checkpoint and losses of that Stage 1
+        self.curves: Dict[str, List[List[Dict[str, Any]]]] = {}  # planner -> per training seed: curve points
 
     def _stamp(self, name: str, since: float) -> float:
         self.timings[name] = round(self.timings.get(name, 0.0) + time.time() - since, 1)
         return time.time()
 
-    def run(self) -> Dict[str, Any]:
-        started = t = time.time()
+    def check_state(self) -> List[str]:
+        """The done cells of ``out``; an error when there are some and this is not a resume, or when they
+        were computed with other settings."""
+        done = self.store.done_names()
+        if done and not self.resume:
+            raise StudyStateError(f"{self.out} already holds {len(done)} done cells of a study ({done[0]}, ...): pass "
+                                  "--resume to continue it (done cells are kept), or choose another --out")
+        self.store.check_compatible()
+        return done
+
+    def prepare(self) -> None:
+        """The world, the scenes' features (kept in memory) and the action statistics."""
+        t = time.time()
         s = self.settings
         self.out.mkdir(parents=True, exist_ok=True)
         write_study_world(self.root, s, self.progress)
         t = self._stamp("world", t)
         base = WAJEPAAgentConfig(**{**s.agent, "image_size": s.image_size})
         self.data = StudyData.load(self.root, s, WAJEPAAgent(SAMPLING, base), self.progress)
-        train = self.data.stacked(self.data.train_set, ("ego_state", "history_actions", "trajectory"))
-        self.train_inputs = train
-        self.stats = compute_action_stats(train["trajectory"].numpy())
+        self.train_inputs = self.data.stacked(self.data.train_set, ("ego_state", "history_actions", "trajectory"))
+        self.stats = compute_action_stats(self.train_inputs["trajectory"].numpy())
         self.test_inputs = self.data.stacked(self.data.test_set, ("ego_state", "history_actions"))
         self.masks = group_masks(self.data.test_tags)
-        t = self._stamp("features", t)
-        planners = [planner(k) for k in s.planners]
-        for seed in s.training_seeds:
-            stage1: Dict[str, str] = {}
-            for p in tqdm(planners, desc=f"training seed {seed}", disable=not self.progress):
-                if p.kind == "constant_velocity" and seed != s.training_seeds[0]:
-                    continue  # deterministic: evaluated once
-                t = time.time()
-                preds = self._predict(p, seed, stage1)
-                t = self._stamp(f"train+sample {p.key}", t)
-                scene = per_scene_metrics(preds, self.data.ground_truth, self.data.boxes, self.data.polygons)
-                self.runs.setdefault(p.key, []).append({"training_seed": seed, "groups": group_values(scene, self.masks)})
-                self.predictions.setdefault(p.key, {})[seed] = preds
-                self._stamp(f"metrics {p.key}", t)
+        self._stamp("features", t)
+
+    def run(self) -> Dict[str, Any]:
+        started = time.time()
+        done = set(self.check_state())
+        self.prepare()
+        cells = study_cells(self.settings)
+        todo = [c for c in cells if c.name not in done]
+        interrupted = [c.name for c in todo if self.store.was_started(c.name)]
+        if done:
+            print(f"resuming: {len(cells) - len(todo)} of {len(cells)} cells done", flush=True)
+        if interrupted:
+            print(f"redoing {len(interrupted)} interrupted cell(s): {', '.join(interrupted)}", flush=True)
+        t = time.time()
+        if self.jobs > 1 and len(todo) > 1:
+            run_cells_in_workers(self, todo)
+        else:
+            for cell in tqdm(todo, desc="study cells", disable=not self.progress):
+                self.run_cell(cell)
+        self._stamp("cells", t)
+        for cell in cells:
+            self._collect(cell)
         summary = {key: over_training_seeds([r["groups"] for r in runs]) for key, runs in self.runs.items()}
         self.timings["total"] = round(time.time() - started, 1)
-        return self._results(summary)
+        return self._results(summary, cells)
 
-    def _predict(self, p: Planner, seed: int, stage1: Dict[str, str]) -> np.ndarray:
+    # ------------------------------------------------------------------ one cell
+    def run_cell(self, cell: Cell) -> None:
+        """Compute ``cell`` from scratch and record it (its Stage-1 cell must be done)."""
+        started = time.time()
+        folder = self.store.start(cell.name)
+        p, s = planner(cell.planner), self.settings
+        if cell.kind == "stage1":
+            result = run_stage1(self.root, folder, s, p.stage1 or {}, cell.seed)
+            self.store.finish(cell.name, {"kind": "stage1", "seed": cell.seed, "checkpoint": result["checkpoint"],
+                                          "losses": result["losses"], "wall_s": round(time.time() - started, 1)})
+            return
+        checkpoint = self.store.read(cell.stage1)["checkpoint"] if cell.stage1 else None
+        preds, curve, losses = self._train_and_predict(p, cell.seed, checkpoint, folder)
+        scene = per_scene_metrics(preds, self.data.ground_truth, self.data.boxes, self.data.polygons)
+        self.store.finish(cell.name, {"kind": "planner", "planner": p.key, "training_seed": cell.seed,
+                                      "groups": group_values(scene, self.masks), "curve": curve, "losses": losses,
+                                      "wall_s": round(time.time() - started, 1)}, {"predictions": preds})
+
+    def _groups_of(self, preds: np.ndarray) -> Dict[str, Dict[str, Optional[float]]]:
+        scene = per_scene_metrics(preds, self.data.ground_truth, self.data.boxes, self.data.polygons)
+        return group_values(scene, self.masks)
+
+    def _train_and_predict(self, p: Planner, seed: int, stage1_checkpoint: Optional[str], folder: Path):
+        """(predictions [S, N, 8, 3], curve points, training losses) of one planner at one training seed."""
         s = self.settings
         if p.kind == "constant_velocity":
-            return constant_velocity_trajectory(self.test_inputs["ego_state"]).numpy()[None].astype(np.float64)
+            return constant_velocity_trajectory(self.test_inputs["ego_state"]).numpy()[None].astype(np.float64), [], []
         if p.kind == "mlp":
             def inputs(x):
                 return x["ego_state"] if p.mlp_inputs == "status" else torch.cat([x["ego_state"], x["history_actions"].flatten(1)], 1)
-            mlp = train_ego_mlp(inputs(self.train_inputs), self.train_inputs["trajectory"], steps=s.mlp_steps, hidden=512, seed=seed)
+
+            curve: List[Dict[str, Any]] = []
+
+            def point(step, mlp):
+                curve.append({"step": step, "groups": self._groups_of(mlp(inputs(self.test_inputs)).numpy()[None].astype(np.float64))})
+
+            mlp = train_ego_mlp(inputs(self.train_inputs), self.train_inputs["trajectory"], steps=s.mlp_steps, hidden=512,
+                                seed=seed, batch_size=s.mlp_batch_size, at_steps=s.mlp_curve, on_step=point)
             with torch.no_grad():
-                return mlp(inputs(self.test_inputs)).numpy()[None].astype(np.float64)
-        checkpoint = None
-        if p.stage1 is not None:
-            key = json.dumps(p.stage1, sort_keys=True)
-            if key not in stage1:
-                name = stage1_name(p.stage1)
-                result = run_stage1(self.root, self.out / "runs" / f"stage1_{name}" / f"seed_{seed}", s, p.stage1, seed)
-                self.stage1[f"{name}/seed_{seed}"] = result
-                stage1[key] = result["checkpoint"]
-            checkpoint = stage1[key]
-        agent = WAJEPAAgent(SAMPLING, agent_config(s, p, self.stats, checkpoint))
-        losses: List[float] = []
-
-        import pytorch_lightning as pl
-
-        class LossRecorder(pl.Callback):
-            def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
-                losses.append(float(outputs["loss"]) if isinstance(outputs, dict) else float(outputs))
-
+                return mlp(inputs(self.test_inputs)).numpy()[None].astype(np.float64), curve, []
+        pl.seed_everything(seed, workers=True)  # the agent's initial weights depend on this cell's seed alone
+        agent = WAJEPAAgent(SAMPLING, agent_config(s, p, self.stats, stage1_checkpoint))
+        recorder = LossRecorder()
+        curve_cb = CurveRecorder(s.curve, lambda a: self._groups_of(sample_test(a, self.data, s.curve_seeds)),
+                                 checkpoint_dir=folder / "curve_checkpoints" if self.keep_curve_checkpoints else None)
         train_agent(agent, self.data.train_set, max_epochs=100_000, max_steps=s.stage2_steps, batch_size=s.batch_size,
-                    seed=seed, progress=False, output_dir=self.out / "runs" / p.key / f"seed_{seed}",
-                    extra_callbacks=[LossRecorder()])
-        self.stage2_losses[f"{p.key}/seed_{seed}"] = losses
-        return sample_test(agent, self.data, s.sampling_seeds)
+                    seed=seed, progress=False, output_dir=folder, extra_callbacks=[recorder, curve_cb])
+        return sample_test(agent, self.data, s.sampling_seeds), curve_cb.points, recorder.losses
 
-    def _results(self, summary: Dict[str, Any]) -> Dict[str, Any]:
+    def _collect(self, cell: Cell) -> None:
+        record = self.store.read(cell.name)
+        if cell.kind == "stage1":
+            self.stage1[cell.name[len("stage1_"):]] = {"checkpoint": record["checkpoint"], "losses": record["losses"]}
+            return
+        self.runs.setdefault(cell.planner, []).append({"training_seed": cell.seed, "groups": record["groups"]})
+        self.predictions.setdefault(cell.planner, {})[cell.seed] = self.store.arrays(cell.name)["predictions"]
+        if planner(cell.planner).kind == "wajepa":
+            self.stage2_losses[cell.name] = record["losses"]
+        if record["curve"]:
+            self.curves.setdefault(cell.planner, []).append(record["curve"])
+        self.timings[f"cell {cell.name}"] = record["wall_s"]
+
+    def _results(self, summary: Dict[str, Any], cells: Sequence[Cell]) -> Dict[str, Any]:
         s = self.settings
         counts = {group: int(mask.sum()) for group, mask in self.masks.items()}
-        onset = np.isin(self.data.test_tags, ["red_light", "obstacle", "pedestrian", "lead_vehicle", "curve"]) & ~self.data.test_responding
+        onset = np.isin(self.data.test_tags, VISION_SITUATIONS) & ~self.data.test_responding
+        curves = {key: curve_summary(runs, s.mlp_batch_size if planner(key).kind == "mlp" else s.batch_size)
+                  for key, runs in self.curves.items()}
         return {
             "settings": s.to_dict(),
             "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
-                        "torch": str(torch.__version__), "python": platform.python_version()},
+                        "torch": str(torch.__version__), "python": platform.python_version(), "jobs": self.jobs},
             "world": {"root": str(self.root), "train_scenes": len(self.data.train_set), "test_scenes": len(self.data.test_set),
                       "test_scenes_per_group": counts, "test_vision_scenes_before_the_ego_responds": int(onset.sum()),
                       "train_tag_shares": self.data.train_tag_shares},
             "planners": {key: {"label": planner(key).label, "runs": self.runs[key], "summary": summary[key]} for key in self.runs},
+            "curves": curves,
             "goals": goal_checks(summary),
+            "cells": [c.name for c in cells],
             "timings_s": self.timings,
             "stage2_losses": self.stage2_losses,
             "stage1_losses": {name: result["losses"] for name, result in self.stage1.items()},
         }
 
 
-__all__ = ["StudyRunner", "StudyData", "write_study_world", "TRAIN_SPLIT", "TEST_SPLIT"]
+# ------------------------------------------------------------------------------------ parallel cells
+
+
+_WORKER: Dict[str, StudyRunner] = {}
+
+
+def _worker_init(out_dir: str, settings: StudySettings, threads: int, keep_curve_checkpoints: bool) -> None:
+    torch.set_num_threads(threads)
+    runner = StudyRunner(Path(out_dir), settings, progress=False, resume=True, keep_curve_checkpoints=keep_curve_checkpoints)
+    runner.prepare()  # the world exists: this reads the scenes' features once per worker
+    _WORKER["runner"] = runner
+
+
+def _worker_run(cell: Cell) -> str:
+    _WORKER["runner"].run_cell(cell)
+    return cell.name
+
+
+def run_cells_in_workers(runner: StudyRunner, todo: Sequence[Cell]) -> None:
+    """Run ``todo`` in ``runner.jobs`` worker processes with ``threads // jobs`` torch threads each: every
+    Stage-1 cell first, then the planner cells. Small models use one core far better than two threads of
+    one process, so on a CPU this is the study's fastest way through its cells; each worker reads the
+    world's features once."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    threads = max(1, torch.get_num_threads() // runner.jobs)
+    context = multiprocessing.get_context("spawn")
+    bar = tqdm(total=len(todo), desc=f"study cells ({runner.jobs} workers)", disable=not runner.progress)
+    with ProcessPoolExecutor(runner.jobs, mp_context=context, initializer=_worker_init,
+                             initargs=(str(runner.out), runner.settings, threads, runner.keep_curve_checkpoints)) as pool:
+        for phase in ("stage1", "planner"):
+            futures = [pool.submit(_worker_run, c) for c in todo if c.kind == phase]
+            for future in as_completed(futures):
+                future.result()  # a failed cell stops the study with its error; its record is never written
+                bar.update(1)
+    bar.close()
+
+
+__all__ = ["StudyRunner", "StudyData", "Cell", "study_cells", "write_study_world", "TRAIN_SPLIT", "TEST_SPLIT",
+           "StudyStateError"]

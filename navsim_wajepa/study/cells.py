@@ -1,0 +1,124 @@
+"""The study's cells: one (planner, training seed) pair, or one Stage-1 run, trained and measured once.
+
+A cell is the unit a stopped study resumes at. It lives in ``runs/<name>/`` under the study's output
+folder and is *done* when its record ``cell.json`` is there; the record is written last and
+atomically, after the cell's arrays (``cell.npz``: its predictions on the held-out scenes), so a
+killed study leaves either a whole cell or a cell without a record, which ``--resume`` redoes from
+the start. Nothing of a done cell is recomputed.
+
+Every record carries the fingerprint of the settings that shaped it (everything in ``StudySettings``
+but the list of planners and training seeds, which only choose *which* cells run). Resuming with other
+settings is an error that names the differences, never a silent mix of two protocols.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import shutil
+from pathlib import Path
+from typing import Any, Dict, List, Mapping, Optional
+
+import numpy as np
+
+from ..fileio import atomic_path, atomic_write_text
+
+RECORD, ARRAYS, STARTED = "cell.json", "cell.npz", "cell.started"
+# settings that pick which cells run, not what a cell computes
+NOT_FINGERPRINTED = ("planners", "training_seeds")
+
+
+class StudyStateError(RuntimeError):
+    """The output folder holds a study that this one must not silently extend or replace."""
+
+
+def settings_fingerprint(settings: Mapping[str, Any]) -> Dict[str, Any]:
+    """The settings a cell's result depends on, as a plain JSON-able dict."""
+    return {k: v for k, v in json.loads(json.dumps(dict(settings), default=list)).items() if k not in NOT_FINGERPRINTED}
+
+
+def fingerprint_digest(fingerprint: Mapping[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(fingerprint, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def differences(saved: Mapping[str, Any], wanted: Mapping[str, Any]) -> List[str]:
+    """``key: saved -> wanted`` for every setting that differs."""
+    keys = sorted(set(saved) | set(wanted))
+    return [f"{k}: {saved.get(k)!r} -> {wanted.get(k)!r}" for k in keys if saved.get(k) != wanted.get(k)]
+
+
+class CellStore:
+    """The cells of one study under ``runs_dir``, all with one settings fingerprint."""
+
+    def __init__(self, runs_dir: Path, fingerprint: Mapping[str, Any]):
+        self.runs = Path(runs_dir)
+        self.fingerprint = dict(fingerprint)
+        self.digest = fingerprint_digest(self.fingerprint)
+
+    def folder(self, name: str) -> Path:
+        return self.runs / name
+
+    def done_names(self) -> List[str]:
+        return sorted(str(p.parent.relative_to(self.runs)) for p in self.runs.rglob(RECORD)) if self.runs.is_dir() else []
+
+    def check_compatible(self) -> None:
+        """Refuse a folder whose done cells were computed with other settings."""
+        for name in self.done_names():
+            saved = json.loads((self.folder(name) / RECORD).read_text())
+            if saved.get("fingerprint_digest") != self.digest:
+                diff = differences(saved.get("fingerprint", {}), self.fingerprint)
+                raise StudyStateError(
+                    f"{self.folder(name) / RECORD} was computed with other study settings ({'; '.join(diff) or 'unknown'}): "
+                    "resume with the settings it was run with, or use another --out")
+
+    def is_done(self, name: str) -> bool:
+        return (self.folder(name) / RECORD).is_file()
+
+    def was_started(self, name: str) -> bool:
+        return (self.folder(name) / STARTED).is_file() and not self.is_done(name)
+
+    def start(self, name: str) -> Path:
+        """A clean folder for a cell about to run (what an interrupted attempt left is the study's own and
+        is removed), with a marker saying it is running."""
+        folder = self.folder(name)
+        if self.is_done(name):
+            raise StudyStateError(f"cell {name} is already done ({folder / RECORD}); it is never recomputed")
+        if folder.exists():
+            shutil.rmtree(folder)
+        folder.mkdir(parents=True)
+        atomic_write_text(folder / STARTED, json.dumps({"cell": name}) + "\n")
+        return folder
+
+    def finish(self, name: str, record: Mapping[str, Any], arrays: Optional[Mapping[str, np.ndarray]] = None) -> None:
+        """Write the cell's arrays, then its record (the record makes it done)."""
+        folder = self.folder(name)
+        if arrays:
+            buffer = io.BytesIO()
+            np.savez(buffer, **{k: np.asarray(v) for k, v in arrays.items()})
+            with atomic_path(folder / ARRAYS) as tmp:
+                tmp.write_bytes(buffer.getvalue())
+        full = {"cell": name, "fingerprint_digest": self.digest, "fingerprint": self.fingerprint, **record}
+        atomic_write_text(folder / RECORD, json.dumps(full, indent=1, default=_json_default) + "\n")
+        (folder / STARTED).unlink(missing_ok=True)
+
+    def read(self, name: str) -> Dict[str, Any]:
+        return json.loads((self.folder(name) / RECORD).read_text())
+
+    def arrays(self, name: str) -> Dict[str, np.ndarray]:
+        path = self.folder(name) / ARRAYS
+        if not path.is_file():
+            return {}
+        with np.load(path, allow_pickle=False) as data:  # plain arrays only: no object pickles
+            return {k: data[k] for k in data.files}
+
+
+def _json_default(value: Any):
+    if isinstance(value, (np.floating, np.integer)):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(f"not JSON-serialisable in a study cell record: {type(value).__name__}")
+
+
+__all__ = ["CellStore", "StudyStateError", "settings_fingerprint", "differences", "RECORD", "ARRAYS", "STARTED"]

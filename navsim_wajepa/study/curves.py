@@ -1,0 +1,102 @@
+"""Learning curves of the study: held-out open-loop metrics at chosen training steps.
+
+A study's budgets come from its learning curves, not from a clock: ``--curve 250,500,...`` evaluates
+every trained planner on all held-out scenes at those steps (WA-JEPA's Stage-2 optimiser steps, the
+MLPs' own steps), so one can see whether a planner is still learning when its budget ends. A planner
+has *converged* when its held-out ADE changes by less than ``CONVERGED_CHANGE`` between its last two
+curve points (``converged``).
+
+A curve point is measured by the same sampler as the final evaluation (``sample``), with the curve's
+sampling seeds, in eval mode; the global RNG state is saved and restored around it, so training with
+curve points follows exactly the trajectory it follows without them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence
+
+import pytorch_lightning as pl
+import torch
+
+from ..eval.stats import seed_statistics
+
+CONVERGED_CHANGE = 0.02  # relative change of held-out ADE between the last two curve points
+CURVE_GROUPS = ("all", "vision", "free")
+
+Evaluate = Callable[[Any], Dict[str, Dict[str, Optional[float]]]]  # trained model -> group -> metric -> value
+
+
+class CurveRecorder(pl.Callback):
+    """Evaluates the agent at the given optimiser steps of a Lightning fit (after the EMA update of that
+    step) and, with ``checkpoint_dir``, saves the checkpoint of each of those steps."""
+
+    def __init__(self, steps: Sequence[int], evaluate: Evaluate, checkpoint_dir: Optional[Path] = None):
+        self.steps = sorted({int(s) for s in steps})
+        self.evaluate = evaluate
+        self.checkpoint_dir = checkpoint_dir
+        self.points: List[Dict[str, Any]] = []
+
+    def on_train_batch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule, outputs: Any, batch: Any,
+                           batch_idx: int) -> None:
+        step = int(trainer.global_step)
+        if step not in self.steps or any(p["step"] == step for p in self.points):
+            return
+        if self.checkpoint_dir is not None:
+            trainer.save_checkpoint(str(Path(self.checkpoint_dir) / f"step_{step}.ckpt"), weights_only=False)
+        agent = getattr(pl_module, "agent", pl_module)
+        self.points.append({"step": step, "groups": measure_without_side_effects(self.evaluate, agent)})
+
+
+def measure_without_side_effects(evaluate: Evaluate, model: torch.nn.Module) -> Dict[str, Any]:
+    """``evaluate(model)`` in eval mode, with the model's training mode and the global RNG restored."""
+    was_training = model.training
+    rng = torch.get_rng_state()
+    try:
+        model.eval()
+        return evaluate(model)
+    finally:
+        torch.set_rng_state(rng)
+        model.train(was_training)
+
+
+def curve_steps(text: str) -> tuple:
+    """``"250,500,1000"`` -> (250, 500, 1000): positive, strictly increasing optimiser steps."""
+    try:
+        steps = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise ValueError(f"--curve: expected comma-separated positive integers (optimiser steps), got {text!r}") from None
+    if not steps or any(s <= 0 for s in steps) or list(steps) != sorted(set(steps)):
+        raise ValueError(f"--curve: expected strictly increasing positive optimiser steps, got {text!r}")
+    return steps
+
+
+def converged(points: Sequence[Mapping[str, Any]], group: str = "all", metric: str = "ade",
+              tolerance: float = CONVERGED_CHANGE) -> Optional[bool]:
+    """Whether the metric changed by less than ``tolerance`` (relative) between the last two points;
+    None with fewer than two points."""
+    values = [p["groups"][group][metric] for p in points if p["groups"].get(group, {}).get(metric) is not None]
+    if len(values) < 2:
+        return None
+    return abs(values[-1] - values[-2]) <= tolerance * abs(values[-2])
+
+
+def curve_summary(runs: Sequence[Sequence[Mapping[str, Any]]], samples_per_step: int,
+                  groups: Sequence[str] = CURVE_GROUPS, metric: str = "ade") -> Dict[str, Any]:
+    """Per curve step, over the training seeds' runs: samples seen, and per group the seed statistics."""
+    steps = sorted({p["step"] for points in runs for p in points})
+    out: Dict[str, Any] = {"steps": steps, "samples": [s * samples_per_step for s in steps], "groups": {}}
+    for group in groups:
+        rows = []
+        for step in steps:
+            values = [p["groups"][group][metric] for points in runs for p in points
+                      if p["step"] == step and p["groups"].get(group, {}).get(metric) is not None]
+            rows.append(None if not values else asdict(seed_statistics(values)))
+        out["groups"][group] = rows
+    out["converged"] = [converged(points) for points in runs]
+    return out
+
+
+__all__ = ["CurveRecorder", "curve_steps", "converged", "curve_summary", "measure_without_side_effects",
+           "CONVERGED_CHANGE", "CURVE_GROUPS"]

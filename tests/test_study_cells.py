@@ -1,0 +1,176 @@
+"""The study's cells and learning curves: a done cell is never recomputed, a stopped study resumes, and a
+curve point is what a separate evaluation of that step's checkpoint gives."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from navsim_wajepa.eval.baselines import train_ego_mlp
+from navsim_wajepa.study.cells import ARRAYS, RECORD, CellStore, StudyStateError, settings_fingerprint
+from navsim_wajepa.study.curves import converged, curve_steps, curve_summary, measure_without_side_effects
+from navsim_wajepa.study.protocol import StudySettings
+from navsim_wajepa.study.run import study_cells
+
+
+def test_a_cell_is_done_only_once_its_record_is_written_after_its_arrays(tmp_path):
+    store = CellStore(tmp_path / "runs", {"stage2_steps": 10})
+    folder = store.start("wajepa/seed_0")
+    assert store.was_started("wajepa/seed_0") and not store.is_done("wajepa/seed_0")
+    (folder / "partial.ckpt").write_bytes(b"half")
+    store = CellStore(tmp_path / "runs", {"stage2_steps": 10})  # a new process after a kill
+    folder = store.start("wajepa/seed_0")  # an interrupted cell starts again from a clean folder
+    assert not (folder / "partial.ckpt").exists()
+    store.finish("wajepa/seed_0", {"groups": {"all": {"ade": 1.5}}}, {"predictions": np.ones((2, 3, 8, 3))})
+    assert store.is_done("wajepa/seed_0") and not store.was_started("wajepa/seed_0")
+    assert store.read("wajepa/seed_0")["groups"]["all"]["ade"] == 1.5
+    assert store.arrays("wajepa/seed_0")["predictions"].shape == (2, 3, 8, 3)
+    assert (folder / ARRAYS).stat().st_mtime_ns <= (folder / RECORD).stat().st_mtime_ns
+    with pytest.raises(StudyStateError, match="never recomputed"):
+        store.start("wajepa/seed_0")
+
+
+def test_cells_of_other_settings_are_refused_with_the_differences_named(tmp_path):
+    old = CellStore(tmp_path / "runs", settings_fingerprint(StudySettings.quick().to_dict()))
+    old.start("cv/seed_0")
+    old.finish("cv/seed_0", {"groups": {}})
+    same = CellStore(tmp_path / "runs", settings_fingerprint(StudySettings.quick().with_overrides(planners=("cv",)).to_dict()))
+    same.check_compatible()  # which planners run does not change what a cell computes
+    other = CellStore(tmp_path / "runs", settings_fingerprint(StudySettings.quick().with_overrides(stage2_steps=61).to_dict()))
+    with pytest.raises(StudyStateError, match=r"stage2_steps: 60 -> 61"):
+        other.check_compatible()
+
+
+def test_stage1_cells_come_first_and_are_shared_by_the_planners_that_start_from_them():
+    settings = StudySettings.quick().with_overrides(training_seeds=(0, 1))
+    cells = study_cells(settings)
+    kinds = [c.kind for c in cells]
+    assert kinds == sorted(kinds, key=lambda k: k != "stage1")  # every Stage-1 cell before every planner cell
+    names = [c.name for c in cells]
+    assert len(names) == len(set(names))
+    by_name = {c.name: c for c in cells}
+    assert by_name["wajepa/seed_1"].stage1 == by_name["cascaded/seed_1"].stage1 == "stage1_paper/seed_1"
+    assert by_name["blind/seed_0"].stage1 == "stage1_blind-True/seed_0"
+    assert by_name["no_stage1/seed_0"].stage1 is None
+    assert [n for n in names if n.startswith("cv/")] == ["cv/seed_0"]  # deterministic: evaluated once
+
+
+def test_curve_steps_and_the_convergence_rule():
+    assert curve_steps("250, 500,1000") == (250, 500, 1000)
+    for bad in ("", "500,250", "0,10", "ten", "10,10"):
+        with pytest.raises(ValueError, match="--curve"):
+            curve_steps(bad)
+
+    def points(*ades):
+        return [{"step": 100 * (i + 1), "groups": {"all": {"ade": a}}} for i, a in enumerate(ades)]
+
+    assert converged(points(2.0, 1.0, 0.99)) is True  # 1% change
+    assert converged(points(2.0, 1.0, 0.95)) is False  # 5% change
+    assert converged(points(1.0)) is None
+    summary = curve_summary([points(2.0, 1.0), points(3.0, 1.2)], samples_per_step=16, groups=("all",))
+    assert summary["samples"] == [1600, 3200]
+    assert summary["groups"]["all"][1]["mean"] == pytest.approx(1.1) and summary["groups"]["all"][1]["n"] == 2
+    with pytest.raises(ValueError, match="beyond the budget"):
+        StudySettings.quick().with_overrides(curve=(30, 600))
+
+
+def test_curve_points_do_not_change_what_the_mlp_learns():
+    g = torch.Generator().manual_seed(0)
+    x, y = torch.randn(200, 8, generator=g), torch.randn(200, 8, 3, generator=g)
+    seen = []
+    plain = train_ego_mlp(x, y, steps=30, hidden=32, seed=3)
+    curved = train_ego_mlp(x, y, steps=30, hidden=32, seed=3, at_steps=(10, 20, 30),
+                           on_step=lambda step, m: seen.append((step, float(m(x).abs().mean()))))
+    assert [s for s, _ in seen] == [10, 20, 30]
+    for a, b in zip(plain.parameters(), curved.parameters()):
+        assert torch.equal(a, b)
+
+
+def test_a_curve_measurement_restores_the_training_mode_and_the_global_rng():
+    model = torch.nn.Dropout(0.5).train()
+    before = torch.get_rng_state()
+    out = measure_without_side_effects(lambda m: {"training": m.training, "draw": float(torch.rand(1))}, model)
+    assert out["training"] is False and model.training is True
+    assert torch.equal(torch.get_rng_state(), before)
+
+
+def test_mlp_training_with_a_non_finite_loss_is_an_error_naming_the_step():
+    x, y = torch.randn(10, 8), torch.full((10, 8, 3), float("nan"))
+    with pytest.raises(FloatingPointError, match="non-finite L1 loss .* step 1"):
+        train_ego_mlp(x, y, steps=5, hidden=8)
+
+
+def test_results_json_of_a_resumed_study_equals_an_uninterrupted_one_apart_from_timings(quick_world, tmp_path):
+    """A ``--quick`` study killed (SIGKILL) in the middle of a cell and resumed with ``--resume`` redoes that cell
+    alone and writes the same results.json as a study that ran through; its curve points are what a separate
+    evaluation of the checkpoint saved at that step gives."""
+    import os
+    import shutil
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    args = ["--quick", "--planners", "cv,ego_mlp,no_stage1", "--training-seeds", "0", "--stage2-steps", "40",
+            "--mlp-steps", "60", "--curve", "20,40", "--keep-curve-checkpoints", "--no-progress", "--threads", "1"]
+    cmd = [sys.executable, "-m", "navsim_wajepa.cli", "study"]
+    through, killed = tmp_path / "through", tmp_path / "killed"
+    for out in (through, killed):
+        shutil.copytree(quick_world, out / "world")  # the same world (its stamp matches): not rewritten
+    subprocess.run(cmd + args + ["--out", str(through)], check=True, capture_output=True, timeout=600)
+
+    process = subprocess.Popen(cmd + args + ["--out", str(killed)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                               start_new_session=True)
+    marker = killed / "runs" / "no_stage1" / "seed_0" / "cell.started"
+    deadline = time.time() + 300
+    while not marker.exists() and process.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    assert marker.exists(), "the study never reached the cell it was meant to be killed in"
+    time.sleep(1.0)  # inside the cell: training
+    os.killpg(process.pid, signal.SIGKILL)
+    process.wait()
+    assert not (killed / "runs" / "no_stage1" / "seed_0" / RECORD).exists()
+    done_before = {p: p.read_bytes() for p in (killed / "runs").rglob(RECORD)}
+    assert len(done_before) == 2  # cv and the MLP were done
+
+    again = subprocess.run(cmd + args + ["--out", str(killed)], capture_output=True, text=True, timeout=600)
+    assert again.returncode == 2 and "--resume" in again.stderr  # a used folder is not silently extended
+    resumed = subprocess.run(cmd + args + ["--out", str(killed), "--resume"], capture_output=True, text=True, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert "redoing 1 interrupted cell(s): no_stage1/seed_0" in resumed.stdout
+    for path, content in done_before.items():
+        assert path.read_bytes() == content, f"{path} was recomputed"
+
+    def comparable(out):
+        results = json.loads((out / "results.json").read_text())
+        for key in ("timings_s", "table", "plots"):
+            results.pop(key)
+        results["world"].pop("root")
+        return results
+
+    assert comparable(killed) == comparable(through)
+
+    # the curve point at step 20 equals a separate evaluation of the checkpoint saved at step 20
+    from navsim_wajepa.agent.agent import WAJEPAAgent
+    from navsim_wajepa.study.protocol import planner
+    from navsim_wajepa.study.run import SAMPLING, StudyRunner, agent_config, sample_test
+
+    record = json.loads((through / "runs" / "no_stage1" / "seed_0" / RECORD).read_text())
+    point = next(p for p in record["curve"] if p["step"] == 20)
+    runner = StudyRunner(through, StudySettings.quick().with_overrides(
+        planners=("cv", "ego_mlp", "no_stage1"), training_seeds=(0,), stage2_steps=40, mlp_steps=60, curve=(20, 40),
+        mlp_curve=(20, 40)), progress=False, resume=True)
+    runner.prepare()
+    checkpoint = through / "runs" / "no_stage1" / "seed_0" / "curve_checkpoints" / "step_20.ckpt"
+    agent = WAJEPAAgent(SAMPLING, agent_config(runner.settings, planner("no_stage1"), runner.stats, None),
+                        checkpoint_path=str(checkpoint))
+    agent.initialize()
+    again = runner._groups_of(sample_test(agent, runner.data, runner.settings.curve_seeds))
+    for group in ("all", "vision", "free"):
+        for metric, value in point["groups"][group].items():
+            if value is not None:
+                assert again[group][metric] == pytest.approx(value, abs=1e-9), (group, metric)
+    assert record["curve"][-1]["groups"] != point["groups"]  # the curve moved between its two points
