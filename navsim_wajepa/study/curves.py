@@ -61,14 +61,14 @@ def measure_without_side_effects(evaluate: Evaluate, model: torch.nn.Module) -> 
         model.train(was_training)
 
 
-def curve_steps(text: str) -> tuple:
+def curve_steps(text: str, option: str = "--curve") -> tuple:
     """``"250,500,1000"`` -> (250, 500, 1000): positive, strictly increasing optimiser steps."""
     try:
         steps = tuple(int(v) for v in text.split(",") if v.strip())
     except ValueError:
-        raise ValueError(f"--curve: expected comma-separated positive integers (optimiser steps), got {text!r}") from None
+        raise ValueError(f"{option}: expected comma-separated positive integers (optimiser steps), got {text!r}") from None
     if not steps or any(s <= 0 for s in steps) or list(steps) != sorted(set(steps)):
-        raise ValueError(f"--curve: expected strictly increasing positive optimiser steps, got {text!r}")
+        raise ValueError(f"{option}: expected strictly increasing positive optimiser steps, got {text!r}")
     return steps
 
 

@@ -37,6 +37,17 @@ def run_study(out_dir: Path, settings: StudySettings, progress: bool = True, pdm
     return results
 
 
+def _integers(parser: argparse.ArgumentParser, option: str, text: str) -> tuple:
+    """Comma-separated distinct non-negative integers (seeds), or a usage error naming ``option``."""
+    try:
+        values = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        values = ()
+    if not values or min(values) < 0 or len(set(values)) != len(values):
+        parser.error(f"{option}: expected comma-separated distinct non-negative integers, got {text!r}")
+    return values
+
+
 def study_cli(argv: Optional[List[str]] = None) -> int:
     parser = argparse.ArgumentParser(prog="wajepa study", description="Does WA-JEPA learn to drive from its cameras? The toy-scale study of the paper's claims.")
     parser.add_argument("--out", type=Path, default=Path("wajepa_study"), help="output folder (default ./wajepa_study)")
@@ -58,7 +69,9 @@ def study_cli(argv: Optional[List[str]] = None) -> int:
         parser.add_argument(f"--{name}-steps", type=int, default=None, help=f"{name} training budget in optimiser steps")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
-    threads = args.threads or max(1, min(os.cpu_count() or 1, 4))
+    if args.out.exists() and not args.out.is_dir():
+        parser.error(f"--out {args.out}: expected a folder for the study's world, cells and results, found a file")
+    threads = args.threads if args.threads is not None else max(1, min(os.cpu_count() or 1, 4))
     if threads < 1 or args.jobs < 1:
         parser.error(f"--threads and --jobs must be positive, got {threads} and {args.jobs}")
     torch.set_num_threads(threads)
@@ -73,22 +86,26 @@ def study_cli(argv: Optional[List[str]] = None) -> int:
         mlp_text = args.mlp_curve or args.curve
         if mlp_text:
             mlp_budget = budgets["mlp_steps"] or settings.mlp_steps
-            curves["mlp_curve"] = tuple(s for s in curve_steps(mlp_text) if args.mlp_curve or s <= mlp_budget)
+            option = "--mlp-curve" if args.mlp_curve else "--curve"
+            curves["mlp_curve"] = tuple(s for s in curve_steps(mlp_text, option) if args.mlp_curve or s <= mlp_budget)
         settings = settings.with_overrides(**{k: v for k, v in budgets.items() if v is not None}, **curves)
     except ValueError as error:
         parser.error(str(error))
     keys = tuple(k for k in args.planners.split(",") if k)
-    for k in keys:
-        planner(k)  # a clear error for an unknown name
+    try:
+        for k in keys:
+            planner(k)  # a clear error for an unknown name
+    except ValueError as error:
+        parser.error(f"--planners: {error}")
     settings = settings.with_overrides(planners=keys)
     if args.training_seeds:
-        settings = settings.with_overrides(training_seeds=tuple(int(v) for v in args.training_seeds.split(",")))
+        settings = settings.with_overrides(training_seeds=_integers(parser, "--training-seeds", args.training_seeds))
     if args.pdms:
         from ..devkit import HAVE_NAVSIM
 
         if not HAVE_NAVSIM:
             parser.error("--pdms needs the NAVSIM devkit (see the README's install section); without it, leave --pdms out")
-    pdms_seeds = tuple(int(v) for v in args.pdms_seeds.split(",")) if args.pdms_seeds else None
+    pdms_seeds = _integers(parser, "--pdms-seeds", args.pdms_seeds) if args.pdms_seeds else None
     try:
         results = run_study(args.out, settings, progress=not args.no_progress, pdms=args.pdms, pdms_seeds=pdms_seeds,
                             resume=args.resume, jobs=args.jobs, keep_curve_checkpoints=args.keep_curve_checkpoints)

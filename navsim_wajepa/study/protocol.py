@@ -117,8 +117,9 @@ class StudySettings:
         for name, steps, budget in (("curve", self.curve, self.stage2_steps), ("mlp_curve", self.mlp_curve, self.mlp_steps)):
             beyond = [s for s in steps if s > budget]
             if beyond:
-                raise ValueError(f"StudySettings.{name}: steps {beyond} lie beyond the budget of {budget} steps; "
-                                 "raise the budget or drop those curve points")
+                option = "--" + name.replace("_", "-")
+                raise ValueError(f"{option} (StudySettings.{name}): steps {beyond} lie beyond the budget of {budget} "
+                                 "steps; raise the budget or drop those curve points")
 
     def to_dict(self) -> Dict[str, Any]:
         from dataclasses import asdict

@@ -155,7 +155,9 @@ def stage1_name(overrides: Dict[str, Any]) -> str:
 def sample_test(agent: WAJEPAAgent, data: StudyData, seeds: Sequence[int]) -> np.ndarray:
     """``[S, N, 8, 3]`` trajectories of every held-out scene for every sampling seed."""
     agent.eval()
-    loader = torch.utils.data.DataLoader(data.test_set, batch_size=64, shuffle=False)
+    # 16 scenes x 10 seeds at a time: the same trajectories as any other batching (seeds are per scene), in
+    # activations that stay in a CPU's caches
+    loader = torch.utils.data.DataLoader(data.test_set, batch_size=16, shuffle=False)
     out = [agent.sample_trajectories(features, list(seeds)).numpy() for features, _ in loader]
     return np.transpose(np.concatenate(out), (1, 0, 2, 3)).astype(np.float64)
 

@@ -41,6 +41,8 @@ def build_optimizer(model: nn.Module, lr_encoder: float, lr_scene_projector: flo
         for params, wd, suffix in ((decay, weight_decay, ""), (no_decay, 0.0, "_no_decay")):
             if params:
                 groups.append({"params": params, "lr": lrs[group], "weight_decay": wd, "name": group + suffix})
-    optimizer = torch.optim.AdamW(groups, betas=(0.9, 0.999), eps=1e-8)
+    # foreach: one multi-tensor kernel per AdamW operation instead of a loop over parameters (the same maths;
+    # torch picks it by itself only for CUDA parameters, and small models on a CPU spend much of a step there)
+    optimizer = torch.optim.AdamW(groups, betas=(0.9, 0.999), eps=1e-8, foreach=True)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, warmup_cosine(warmup_steps, total_steps, min_lr_ratio))
     return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}

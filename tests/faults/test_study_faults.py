@@ -1,0 +1,89 @@
+"""Fault table of ``wajepa study``'s options for cells, resume, budgets and curves: each bad input exits
+with code 2, names the option or the file, and changes nothing on disk. (Interruption: a study killed
+mid-cell and resumed is ``tests/test_study_cells.py``'s
+``test_results_json_of_a_resumed_study_equals_an_uninterrupted_one_apart_from_timings``.)"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from navsim_wajepa.study.cells import CellStore, settings_fingerprint
+from navsim_wajepa.study.main import study_cli
+from navsim_wajepa.study.protocol import StudySettings
+
+
+def _run(argv, capsys):
+    try:
+        code = study_cli([str(a) for a in argv])
+    except SystemExit as exit_:
+        code = exit_.code
+    return code, capsys.readouterr().err
+
+
+def _files(root):
+    return {str(p): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()} if root.exists() else {}
+
+
+def _done_cell(out, settings):
+    store = CellStore(out / "runs", settings_fingerprint(settings.to_dict()))
+    store.start("cv/seed_0")
+    store.finish("cv/seed_0", {"kind": "planner", "groups": {}})
+
+
+ROWS = [
+    # (argv after --quick --out OUT, what the error must name)
+    (["--curve", "500,250"], "--curve"),
+    (["--curve", "ten"], "--curve"),
+    (["--curve", "30,600"], "beyond the budget"),
+    (["--mlp-curve", "0,10"], "--curve"),
+    (["--jobs", "0"], "--jobs"),
+    (["--threads", "-1"], "--threads"),
+    (["--stage2-steps", "-5"], "--stage2-steps"),
+    (["--planners", "wa-jepa"], "unknown planner"),
+]
+
+
+@pytest.mark.parametrize("argv, named", ROWS, ids=[" ".join(r[0]) for r in ROWS])
+def test_bad_study_options_exit_2_naming_the_option_and_touch_nothing(tmp_path, capsys, argv, named):
+    out = tmp_path / "study"
+    code, err = _run(["--quick", "--out", out, "--no-progress", *argv], capsys)
+    assert code == 2 and named in err and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_an_out_path_that_is_a_file_is_refused_and_the_file_kept(tmp_path, capsys):
+    target = tmp_path / "results.json"
+    target.write_text('{"mine": true}\n')
+    code, err = _run(["--quick", "--out", target, "--no-progress"], capsys)
+    assert code == 2 and str(target) in err and "found a file" in err
+    assert target.read_text() == '{"mine": true}\n'
+
+
+def test_a_folder_with_done_cells_needs_resume(tmp_path, capsys):
+    out = tmp_path / "study"
+    _done_cell(out, StudySettings.quick())
+    before = _files(out)
+    code, err = _run(["--quick", "--out", out, "--no-progress"], capsys)
+    assert code == 2 and "--resume" in err and str(out) in err
+    assert _files(out) == before
+
+
+def test_resume_with_other_settings_names_every_difference_and_touches_nothing(tmp_path, capsys):
+    out = tmp_path / "study"
+    _done_cell(out, StudySettings.quick().with_overrides(stage2_steps=70))
+    before = _files(out)
+    code, err = _run(["--quick", "--out", out, "--no-progress", "--resume", "--stage2-steps", "80"], capsys)
+    assert code == 2 and "stage2_steps: 70 -> 80" in err and "cell.json" in err
+    assert _files(out) == before
+    record = json.loads((out / "runs" / "cv" / "seed_0" / "cell.json").read_text())
+    assert record["fingerprint"]["stage2_steps"] == 70
+
+
+@pytest.mark.parametrize("argv, named", [(["--training-seeds", "0,a"], "--training-seeds"),
+                                         (["--training-seeds", "1,1"], "--training-seeds"),
+                                         (["--threads", "0"], "--threads")])
+def test_bad_seed_lists_and_thread_counts_exit_2(tmp_path, capsys, argv, named):
+    code, err = _run(["--quick", "--out", tmp_path / "study", "--no-progress", *argv], capsys)
+    assert code == 2 and named in err and "Traceback" not in err
