@@ -174,3 +174,59 @@ def test_results_json_of_a_resumed_study_equals_an_uninterrupted_one_apart_from_
             if value is not None:
                 assert again[group][metric] == pytest.approx(value, abs=1e-9), (group, metric)
     assert record["curve"][-1]["groups"] != point["groups"]  # the curve moved between its two points
+
+
+def test_the_foreach_adamw_of_both_stages_takes_the_same_steps_as_the_per_parameter_loop(make_agent_config):
+    """The optimiser's speed lever (multi-tensor kernels) keeps the maths: after three steps on the same
+    batches, every weight equals that of torch's per-parameter AdamW with the same groups."""
+    from navsim_wajepa.model.wajepa import WAJEPA
+    from navsim_wajepa.train.optim import build_optimizer
+
+    def trained(foreach: bool):
+        torch.manual_seed(0)
+        model = WAJEPA(make_agent_config().model_config())
+        opt = build_optimizer(model, 1e-3, 3e-3, 3e-3, 0.04, 2, 10, 0.01)["optimizer"]
+        assert all(g.get("foreach") for g in opt.param_groups)
+        if not foreach:
+            opt = torch.optim.AdamW(opt.param_groups, betas=(0.9, 0.999), eps=1e-8, foreach=False)
+        g = torch.Generator().manual_seed(1)
+        for _ in range(3):
+            history = torch.randint(0, 255, (2, 4, 4, 3, 32, 64), dtype=torch.uint8, generator=g)
+            future = torch.randint(0, 255, (2, 4, 8, 3, 32, 64), dtype=torch.uint8, generator=g)
+            loss, _ = model.stage2_loss(model.encode_context(history), future, torch.randn(2, 8, 3, generator=g),
+                                        torch.randn(2, 4, 3, generator=g), torch.randn(2, 8, generator=g),
+                                        generator=torch.Generator().manual_seed(2))
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        return [p.detach().clone() for p in model.parameters()]
+
+    for a, b in zip(trained(True), trained(False)):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_the_pdms_sub_score_table_is_read_from_navsim_csv_columns_not_recomputed(tmp_path):
+    """The study's PDMS breakdown averages NAVSIM's own columns: its PDMS is the mean of the ``score`` column
+    even where that is not the product of the sub-scores' PDMS formula (here random), and every sub-score is
+    the mean of its column over the group's tokens, then over sampling seeds."""
+    from test_stats import TOKENS, write_one_stage_csv
+
+    from navsim_wajepa.study.metrics import group_masks
+    from navsim_wajepa.study.pdms import per_token_rows, sub_score_summary, sub_score_table, sub_scores
+
+    csvs = [write_one_stage_csv(tmp_path / f"seed{i}.csv", 0.5, seed=i) for i in range(2)]
+    rows = [per_token_rows(c) for c in csvs]
+    assert list(rows[0].index) == list(TOKENS)  # the summary row is not a token
+    assert "average_all_frames" not in rows[0].index
+    tags = ["red_light" if i % 2 else "free" for i in range(len(TOKENS))]
+    masks = group_masks(tags)
+    per_run = sub_scores(rows, list(TOKENS), masks)
+    for column in ("score", "no_at_fault_collisions", "ego_progress", "two_frame_extended_comfort"):
+        expected_all = np.mean([r[column].mean() for r in rows])
+        expected_vision = np.mean([r[column].iloc[1::2].mean() for r in rows])
+        assert per_run["all"][column] == pytest.approx(expected_all)
+        assert per_run["vision"][column] == pytest.approx(expected_vision)
+    summary = sub_score_summary([per_run, per_run])
+    table = sub_score_table({"wajepa": {"sub_scores": summary}})
+    assert table.splitlines()[0] == "| planner | NC | DAC | DDC | TLC | EP | TTC | LK | HC | EC | PDMS |"
+    assert f"{per_run['all']['score']:.3f}" in table.splitlines()[2]

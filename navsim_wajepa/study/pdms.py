@@ -7,7 +7,9 @@ seeds). Each (planner, training seed, sampling seed) becomes a NAVSIM submission
 (``scoring.replay.PrecomputedTrajectoryAgent``): NAVSIM does the scene selection, the PDM
 simulation and the scoring; nothing here re-implements a metric. A planner's PDMS is the mean over
 its sampling seeds, with the 95% t-interval over training seeds; per-situation PDMS comes from
-NAVSIM's per-token rows.
+NAVSIM's per-token rows. The sub-scores (NC, DAC, DDC, TLC, EP, TTC, LK, HC, EC: whatever columns NAVSIM's
+CSV has) are read from the same rows and averaged the same way, never recomputed from trajectories, so the
+table says which of NAVSIM's terms pull a planner down.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from ..devkit import Trajectory, TrajectorySampling
 from ..eval.stats import seed_statistics
 from ..scoring.navsim_runner import NAVSIM_MAIN_MODULES, run_navsim_main, scoring_overrides
 from ..scoring.plan import find_seed_csv
+from ..scoring.score_csv import SUB_METRIC_NAMES, V1_SUB_METRICS, V2_SUB_METRICS
 from ..scoring.submission import build_submission, write_submission
 from ..world import VISION_SITUATIONS
 from .metrics import group_masks
@@ -77,20 +80,59 @@ def score_planners(runner, seeds: Sequence[int]) -> Dict[str, Any]:
                     overrides = scoring_overrides(common, submission, run_dir) + [f"experiment_name=study_{key}"]
                     run_navsim_main(NAVSIM_MAIN_MODULES["one-stage"], overrides, run_dir / "navsim.log", echo=False)
                     csv = find_seed_csv(run_dir)
-                per_seed.append(_per_token_scores(csv))
-            runs.append({"training_seed": training_seed, "groups": _group_pdms(per_seed, tokens, masks)})
+                per_seed.append(per_token_rows(csv))
+            runs.append({"training_seed": training_seed, "groups": _group_pdms([f["score"] for f in per_seed], tokens, masks),
+                         "sub_scores": sub_scores(per_seed, tokens, masks)})
         groups = runs[0]["groups"]
         summary = {g: (asdict(seed_statistics([r["groups"][g] for r in runs])) if groups[g] is not None else None)
                    for g in groups if g != "num_scored"}
-        results[key] = {"runs": runs, "summary": summary}
-    return {"split": split_config, "sampling_seeds": list(seeds), "planners": results, "table": pdms_table(results)}
+        results[key] = {"runs": runs, "summary": summary, "sub_scores": sub_score_summary([r["sub_scores"] for r in runs])}
+    return {"split": split_config, "sampling_seeds": list(seeds), "planners": results, "table": pdms_table(results),
+            "sub_score_table": sub_score_table(results)}
 
 
-def _per_token_scores(csv: Path) -> pd.Series:
+def per_token_rows(csv: Path) -> pd.DataFrame:
+    """NAVSIM's valid per-token rows of a one-stage (or v1) CSV, indexed by token: ``score`` and every
+    sub-metric column the file has, as NAVSIM wrote them."""
     frame = pd.read_csv(csv, dtype={"token": str})
     frame = frame[frame["valid"].astype(str).str.lower().isin(("true", "1"))]
     frame = frame[frame["token"].str.fullmatch(r"[0-9a-f]{16}")]  # per-token rows, not the summary row
-    return frame.set_index("token")["score"].astype(float)
+    columns = [c for c in dict.fromkeys(V2_SUB_METRICS + V1_SUB_METRICS) if c in frame.columns] + ["score"]
+    return frame.set_index("token")[columns].astype(float)
+
+
+def sub_scores(per_seed: Sequence[pd.DataFrame], tokens: Sequence[str], masks,
+               groups: Sequence[str] = ("all", "vision")) -> Dict[str, Dict[str, float]]:
+    """Per group and column (PDMS and each sub-score): the mean over the group's scored tokens, then over
+    the sampling seeds."""
+    out: Dict[str, Dict[str, float]] = {}
+    for group in groups:
+        wanted = [t for t, m in zip(tokens, masks[group]) if m]
+        rows = [f.reindex(wanted).dropna(how="all") for f in per_seed]
+        if not all(len(r) for r in rows):
+            continue
+        out[group] = {c: float(np.mean([r[c].mean() for r in rows])) for c in per_seed[0].columns}
+    return out
+
+
+def sub_score_summary(runs: Sequence[Dict[str, Dict[str, float]]]) -> Dict[str, Dict[str, Any]]:
+    """Seed statistics over training seeds of every group's PDMS and sub-scores."""
+    return {group: {c: asdict(seed_statistics([r[group][c] for r in runs])) for c in runs[0][group]}
+            for group in runs[0] if all(group in r for r in runs)}
+
+
+def sub_score_table(results: Dict[str, Any], group: str = "all") -> str:
+    """PDMS and NAVSIM's sub-scores per planner on ``group``'s scenes (the columns NAVSIM's CSVs have)."""
+    columns = next((list(r["sub_scores"][group]) for r in results.values() if group in r.get("sub_scores", {})), [])
+    if not columns:
+        return ""
+    names = ["PDMS" if c == "score" else SUB_METRIC_NAMES.get(c, c) for c in columns]
+    lines = ["| planner | " + " | ".join(names) + " |", "|---" * (len(columns) + 1) + "|"]
+    for key, result in results.items():
+        stats = result.get("sub_scores", {}).get(group)
+        if stats:
+            lines.append(f"| {planner(key).label} | " + " | ".join(interval_cell(stats[c], 3) for c in columns) + " |")
+    return "\n".join(lines)
 
 
 def _group_pdms(per_seed: Sequence[pd.Series], tokens: Sequence[str], masks) -> Dict[str, Any]:

@@ -65,6 +65,9 @@ def results_table(results: Mapping[str, Any]) -> str:
         lines += ["", *curves_table(results)]
     if results.get("pdms"):
         lines += ["", "PDMS, NAVSIM's one-stage scorer on the held-out logs:", "", results["pdms"]["table"]]
+        if results["pdms"].get("sub_score_table"):
+            lines += ["", "PDMS and NAVSIM's sub-scores, all held-out scenes (read from NAVSIM's CSV columns):", "",
+                      results["pdms"]["sub_score_table"]]
     lines += ["", "Goals (lower ADE and collision rate are better):", ""]
     for check in results["goals"]:
         verdict = "met" if check["met"] else ("not met" if check["met"] is not None else "n/a (one training seed, no interval)")
