@@ -230,3 +230,25 @@ def test_the_pdms_sub_score_table_is_read_from_navsim_csv_columns_not_recomputed
     table = sub_score_table({"wajepa": {"sub_scores": summary}})
     assert table.splitlines()[0] == "| planner | NC | DAC | DDC | TLC | EP | TTC | LK | HC | EC | PDMS |"
     assert f"{per_run['all']['score']:.3f}" in table.splitlines()[2]
+
+
+def test_the_attentive_probe_reads_a_tag_that_is_in_the_features_and_stays_at_chance_when_none_is():
+    """The probe's instrument check: a tag written into one token of the features is learned (balanced
+    accuracy near 1 on held-out scenes); constant features (the blind encoder's case) give chance."""
+    from navsim_wajepa.study.probe import chance_level, probe_scores, tag_labels, train_probe
+    from navsim_wajepa.world import SITUATIONS
+
+    g = torch.Generator().manual_seed(0)
+    tags = [SITUATIONS[i % 3] for i in range(240)]
+    labels = tag_labels(tags)
+    features = torch.randn(240, 6, 16, generator=g) * 0.1
+    features[torch.arange(240), 2, labels] += 2.0  # token 2 carries the tag
+    probe = train_probe(features[:160], labels[:160], steps=200, seed=0)
+    assert probe_scores(probe, features[160:], labels[160:])["balanced_accuracy"] > 0.9
+    constant = torch.ones(240, 6, 16)
+    probe = train_probe(constant[:160], labels[:160], steps=100, seed=0)
+    scores = probe_scores(probe, constant[160:], labels[160:])
+    assert scores["balanced_accuracy"] == pytest.approx(chance_level(tags[160:]))
+    assert scores["recall_pedestrian"] is None  # a tag absent from the held-out scenes has no recall
+    with pytest.raises(ValueError, match="cut_in"):
+        tag_labels(["free", "cut_in"])

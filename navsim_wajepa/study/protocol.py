@@ -91,6 +91,8 @@ class StudySettings:
     curve: Tuple[int, ...] = ()
     mlp_curve: Tuple[int, ...] = ()
     curve_seeds: Tuple[int, ...] = (0,)
+    # the frozen-feature probe (``probe.py``): its optimiser steps; 0 turns it off
+    probe_steps: int = 400
     planners: Tuple[str, ...] = PLANNER_KEYS
     # the CPU-sized WA-JEPA every variant shares: the tiny preset (a 2-block ViT of width 64, a 2-block
     # predictor of width 64) with learning rates for training from scratch on a CPU, not the paper's
@@ -108,7 +110,7 @@ class StudySettings:
     @classmethod
     def quick(cls) -> StudySettings:
         return cls(train_logs=6, test_logs=3, frames=40, training_seeds=(0, 1), sampling_seeds=(0, 1, 2),
-                   stage1_steps=30, stage2_steps=60, mlp_steps=300)
+                   stage1_steps=30, stage2_steps=60, mlp_steps=300, probe_steps=100)
 
     def with_overrides(self, **kwargs: Any) -> StudySettings:
         return replace(self, **kwargs)

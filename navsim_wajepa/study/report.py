@@ -63,6 +63,8 @@ def results_table(results: Mapping[str, Any]) -> str:
                      f"{interval_cell(planner['summary']['all']['drivable_area_violation_rate'], 3)} |")
     if results.get("curves"):
         lines += ["", *curves_table(results)]
+    if results.get("probe", {}).get("sources"):
+        lines += ["", *probe_table(results["probe"])]
     if results.get("pdms"):
         lines += ["", "PDMS, NAVSIM's one-stage scorer on the held-out logs:", "", results["pdms"]["table"]]
         if results["pdms"].get("sub_score_table"):
@@ -89,6 +91,21 @@ def curves_table(results: Mapping[str, Any], group: str = "all") -> List[str]:
                  for step, samples, row in zip(curve["steps"], curve["samples"], curve["groups"][group])]
         verdicts = ", ".join({True: "yes", False: "no", None: "n/a"}[c] for c in curve["converged"])
         lines.append(f"- {label}: " + "; ".join(cells) + f". Converged (per training seed): {verdicts}")
+    return lines
+
+
+def probe_table(probe: Mapping[str, Any]) -> List[str]:
+    """The frozen-feature probe: balanced accuracy and per-tag recall of each feature source."""
+    labels = {"stage1": "Stage-1 encoder (the paper's recipe)", "random_init": "random initialisation",
+              "blind": "blind Stage-1 encoder (grey images)"}
+    tags = [k for k in next(iter(probe["sources"].values())) if k.startswith("recall_")]
+    lines = [f"Frozen-feature probe (an attentive probe on Z_ctx, trained on the training logs, scored on the held-out "
+             f"logs; balanced accuracy over the situation tags, chance {probe['chance_balanced_accuracy']:.3f}):", "",
+             "| features | balanced accuracy | " + " | ".join(t[len("recall_"):] for t in tags) + " |",
+             "|---" * (len(tags) + 2) + "|"]
+    for source, scores in probe["sources"].items():
+        lines.append(f"| {labels.get(source, source)} | {interval_cell(scores['balanced_accuracy'], 3)} | "
+                     + " | ".join(interval_cell(scores[t], 2) for t in tags) + " |")
     return lines
 
 

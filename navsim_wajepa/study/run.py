@@ -43,11 +43,12 @@ from ..devkit.training import SceneFeatureDataset, scene_entries, train_agent
 from ..eval import openloop
 from ..eval.baselines import constant_velocity_trajectory, train_ego_mlp
 from ..fileio import atomic_write_text
-from ..train.pretrain import compose_config, run_pretrain
+from ..train.pretrain import Stage1Module, compose_config, run_pretrain
 from ..world import SITUATIONS, VISION_SITUATIONS
 from .cells import CellStore, StudyStateError, settings_fingerprint
 from .curves import CurveRecorder, curve_summary
 from .metrics import goal_checks, group_masks, group_values, over_training_seeds, per_scene_metrics
+from .probe import probe_features, probe_goal, probe_summary
 from .protocol import Planner, StudySettings, planner
 
 TRAIN_SPLIT, TEST_SPLIT = "study_train", "study_test"
@@ -83,6 +84,7 @@ class StudyData:
 
     train_set: SceneFeatureDataset
     test_set: SceneFeatureDataset
+    train_tags: List[str]
     test_tokens: List[str]
     test_tags: List[str]
     test_responding: np.ndarray
@@ -111,7 +113,7 @@ class StudyData:
         gt = np.stack([np.asarray(s.get_future_trajectory(8).poses, dtype=np.float64) for s in scenes])
         train_tokens = [token for _, token, _ in entries[TRAIN_SPLIT]]
         shares = {tag: float(np.mean([tags[TRAIN_SPLIT][t]["tag"] == tag for t in train_tokens])) for tag in SITUATIONS}
-        return StudyData(sets[TRAIN_SPLIT], sets[TEST_SPLIT], tokens, [tags[TEST_SPLIT][t]["tag"] for t in tokens],
+        return StudyData(sets[TRAIN_SPLIT], sets[TEST_SPLIT], [tags[TRAIN_SPLIT][t]["tag"] for t in train_tokens], tokens, [tags[TEST_SPLIT][t]["tag"] for t in tokens],
                          np.array([tags[TEST_SPLIT][t]["responding_now"] for t in tokens]), gt, boxes, polygons, shares)
 
     def stacked(self, dataset: SceneFeatureDataset, keys: Sequence[str]) -> Dict[str, torch.Tensor]:
@@ -177,8 +179,8 @@ class Cell:
     """One unit of the study: a Stage-1 run (``kind="stage1"``) or one planner at one training seed."""
 
     name: str  # its folder under runs/, e.g. "stage1_paper/seed_0" or "wajepa/seed_0"
-    kind: str  # stage1 | planner
-    planner: str  # the planner key (stage1: the first planner that needs it)
+    kind: str  # stage1 | planner | probe
+    planner: str  # the planner key (stage1: the first planner that needs it; probe: the feature source)
     seed: int
     stage1: Optional[str] = None  # planner cells: the Stage-1 cell whose checkpoint initialises them
 
@@ -197,7 +199,16 @@ def study_cells(settings: StudySettings) -> List[Cell]:
                 if all(c.name != needs for c in stage1):
                     stage1.append(Cell(needs, "stage1", p.key, seed))
             planners.append(Cell(f"{p.key}/seed_{seed}", "planner", p.key, seed, needs))
-    return stage1 + planners
+    probes: List[Cell] = []
+    if settings.probe_steps > 0:
+        for seed in settings.training_seeds:
+            for source, stage1_cell in (("stage1", f"stage1_paper/seed_{seed}"), ("random_init", None),
+                                        ("blind", f"stage1_blind-True/seed_{seed}")):
+                if stage1_cell is None or any(c.name == stage1_cell for c in stage1):
+                    probes.append(Cell(f"probe_{source}/seed_{seed}", "probe", source, seed, stage1_cell))
+        if not any(c.planner == "stage1" for c in probes):
+            probes = []  # without a Stage-1 encoder to compare, there is no probe question
+    return stage1 + planners + probes
 
 
 class StudyRunner:
@@ -216,6 +227,7 @@ class StudyRunner:
         self.stage2_losses: Dict[str, List[float]] = {}
         self.stage1: Dict[str, Dict[str, Any]] = {}  # "<name>/seed_<k>" -> checkpoint and losses of that Stage 1
         self.curves: Dict[str, List[List[Dict[str, Any]]]] = {}  # planner -> per training seed: curve points
+        self.probes: Dict[str, List[Dict[str, Optional[float]]]] = {}  # feature source -> per training seed: scores
 
     def _stamp(self, name: str, since: float) -> float:
         self.timings[name] = round(self.timings.get(name, 0.0) + time.time() - since, 1)
@@ -281,12 +293,30 @@ class StudyRunner:
             self.store.finish(cell.name, {"kind": "stage1", "seed": cell.seed, "checkpoint": result["checkpoint"],
                                           "losses": result["losses"], "wall_s": round(time.time() - started, 1)})
             return
+        if cell.kind == "probe":
+            self.store.finish(cell.name, {"kind": "probe", "source": cell.planner, "seed": cell.seed,
+                                          "scores": self._probe(cell), "wall_s": round(time.time() - started, 1)})
+            return
         checkpoint = self.store.read(cell.stage1)["checkpoint"] if cell.stage1 else None
         preds, curve, losses = self._train_and_predict(p, cell.seed, checkpoint, folder)
         scene = per_scene_metrics(preds, self.data.ground_truth, self.data.boxes, self.data.polygons)
         self.store.finish(cell.name, {"kind": "planner", "planner": p.key, "training_seed": cell.seed,
                                       "groups": group_values(scene, self.masks), "curve": curve, "losses": losses,
                                       "wall_s": round(time.time() - started, 1)}, {"predictions": preds})
+
+    def _probe(self, cell: Cell) -> Dict[str, Optional[float]]:
+        """The frozen-feature probe of one encoder (``probe.py``): a Stage-1 checkpoint, or random weights."""
+        pl.seed_everything(cell.seed, workers=True)
+        if cell.stage1 is not None:
+            model = Stage1Module.load_model(self.store.read(cell.stage1)["checkpoint"])
+        else:
+            model = WAJEPAAgent(SAMPLING, agent_config(self.settings, planner("no_stage1"), self.stats, None)).model
+        if not hasattr(self, "_probe_cameras"):
+            self._probe_cameras = (self.data.stacked(self.data.train_set, ("cameras",))["cameras"],
+                                   self.data.stacked(self.data.test_set, ("cameras",))["cameras"])
+        train_cameras, test_cameras = self._probe_cameras
+        return probe_features(model, train_cameras, self.data.train_tags, test_cameras, self.data.test_tags,
+                              steps=self.settings.probe_steps, seed=cell.seed)
 
     def _groups_of(self, preds: np.ndarray) -> Dict[str, Dict[str, Optional[float]]]:
         scene = per_scene_metrics(preds, self.data.ground_truth, self.data.boxes, self.data.polygons)
@@ -321,6 +351,9 @@ class StudyRunner:
 
     def _collect(self, cell: Cell) -> None:
         record = self.store.read(cell.name)
+        if cell.kind == "probe":
+            self.probes.setdefault(cell.planner, []).append(record["scores"])
+            return
         if cell.kind == "stage1":
             self.stage1[cell.name[len("stage1_"):]] = {"checkpoint": record["checkpoint"], "losses": record["losses"]}
             return
@@ -347,7 +380,8 @@ class StudyRunner:
                       "train_tag_shares": self.data.train_tag_shares},
             "planners": {key: {"label": planner(key).label, "runs": self.runs[key], "summary": summary[key]} for key in self.runs},
             "curves": curves,
-            "goals": goal_checks(summary),
+            "probe": probe_summary(self.probes, self.data.test_tags),
+            "goals": goal_checks(summary) + probe_goal(self.probes),
             "cells": [c.name for c in cells],
             "timings_s": self.timings,
             "stage2_losses": self.stage2_losses,
@@ -387,7 +421,7 @@ def run_cells_in_workers(runner: StudyRunner, todo: Sequence[Cell]) -> None:
     with ProcessPoolExecutor(runner.jobs, mp_context=context, initializer=_worker_init,
                              initargs=(str(runner.out), runner.settings, threads, runner.keep_curve_checkpoints)) as pool:
         for phase in ("stage1", "planner"):
-            futures = [pool.submit(_worker_run, c) for c in todo if c.kind == phase]
+            futures = [pool.submit(_worker_run, c) for c in todo if (c.kind == "stage1") == (phase == "stage1")]
             for future in as_completed(futures):
                 future.result()  # a failed cell stops the study with its error; its record is never written
                 bar.update(1)
