@@ -1,17 +1,20 @@
 """Atomic file writes: a temporary file in the destination folder, then ``os.replace``, so an
-interrupted write never leaves a half-written file under the final name; and pickles that
-numpy 1 and numpy 2 both load (``dump_portable_pickle`` / ``write_portable_pickle``)."""
+interrupted write never leaves a half-written file under the final name; pickles that
+numpy 1 and numpy 2 both load (``dump_portable_pickle`` / ``write_portable_pickle``); and the
+one restricted unpickler every pickle we read goes through (``load_pickle`` / ``loads_pickle``:
+data is never code, see ``RestrictedUnpickler``)."""
 
 from __future__ import annotations
 
 import contextlib
+import importlib
 import io
 import operator
 import os
 import pickle
 import tempfile
 from pathlib import Path
-from typing import Callable, Iterator, Union
+from typing import IO, Callable, FrozenSet, Iterator, Optional, Set, Tuple, Union
 
 import numpy as np
 
@@ -129,6 +132,163 @@ def write_portable_pickle(path, obj: object) -> None:
     """Write ``dump_portable_pickle(obj)`` to ``path`` atomically (temporary name in the same
     folder, then renamed)."""
     atomic_write_bytes(path, dump_portable_pickle(obj))
+
+
+# --------------------------------------------------------------------------------------------
+# Restricted unpickling: data is never code
+# --------------------------------------------------------------------------------------------
+#
+# A pickle names the callables that rebuild it (``module.qualname``) and ``pickle.load`` imports
+# and calls whatever it names, ``os.system`` included. ``RestrictedUnpickler`` resolves only the
+# names of an allow-list. Each group below lists what a real file kind was found to contain
+# (read with a recording unpickler, not guessed); plain containers and scalars (dict, list,
+# tuple, str, bytes, int, float, bool, None) are pickle opcodes and need no name at all.
+
+#: Builtins that protocols 0-3 name: sets and frozensets (protocol < 4), bytes (protocol < 3
+#: writes ``_codecs.encode(text, "latin1")``), bytearray and complex (any protocol), and the
+#: ``OrderedDict`` of a pickled torch tensor's backward hooks.
+BUILTIN_CLASSES: FrozenSet[str] = frozenset({
+    "builtins.set", "builtins.frozenset", "builtins.bytearray", "builtins.complex",
+    "_codecs.encode", "collections.OrderedDict",
+})
+
+#: numpy's own array, dtype and scalar reconstruction (``pickle.dump`` of numpy data), in both
+#: spellings: numpy 1 writes ``numpy.core.*`` and numpy 2 ``numpy._core.*``; either is read from
+#: the numpy installed (``_resolve``). ``_reconstruct`` is protocols 2-4 and object arrays,
+#: ``_frombuffer`` protocol 5; ``scalar`` is a numpy scalar (e.g. OpenScene's float64 quaternion
+#: components). Plus what ``PortablePickler`` writes: ``numpy.array``, ``numpy.reshape``,
+#: ``_operator.getitem``.
+NUMPY_CLASSES: FrozenSet[str] = frozenset({
+    "numpy.ndarray", "numpy.dtype",
+    "numpy.core.multiarray._reconstruct", "numpy.core.multiarray.scalar", "numpy.core.numeric._frombuffer",
+    "numpy._core.multiarray._reconstruct", "numpy._core.multiarray.scalar", "numpy._core.numeric._frombuffer",
+    "numpy.array", "numpy.reshape", "_operator.getitem",
+})
+
+#: A pickled torch tensor (NAVSIM's feature cache, ``Dict[str, Tensor]`` per builder): the
+#: tensor is ``torch._utils._rebuild_tensor_v2(storage, ...)`` and its storage
+#: ``torch.storage._load_from_bytes(bytes)``, whose bytes are a whole ``torch.save`` file that
+#: torch itself would load with ``weights_only=False``; here they are loaded with
+#: ``weights_only=True`` (``_load_storage_weights_only``).
+TORCH_TENSOR_CLASSES: FrozenSet[str] = frozenset({
+    "torch._utils._rebuild_tensor_v2", "torch.storage._load_from_bytes",
+})
+
+#: A NAVSIM submission pickle (``{token: Trajectory}``): the devkit's classes, or our stand-ins
+#: of the same name where the devkit is not installed.
+TRAJECTORY_CLASSES: FrozenSet[str] = frozenset({
+    "navsim.common.dataclasses.Trajectory",
+    "nuplan.planning.simulation.trajectory.trajectory_sampling.TrajectorySampling",
+    "navsim_wajepa.devkit.standins.Trajectory",
+    "navsim_wajepa.devkit.standins.TrajectorySampling",
+})
+
+#: A synthetic-world record (``synthetic_world/<split>/<log>.pkl``): its lane, road and area
+#: polygons are shapely 2 geometries, pickled as ``shapely.io.from_wkb(bytes)``.
+SHAPELY_CLASSES: FrozenSet[str] = frozenset({"shapely.io.from_wkb"})
+
+#: What OpenScene logs, synthetic-scene pickles, partial sampling results and the HUGSIM pipe may
+#: hold; the other kinds add their group.
+DATA_CLASSES: FrozenSet[str] = BUILTIN_CLASSES | NUMPY_CLASSES
+FEATURE_CACHE_CLASSES: FrozenSet[str] = DATA_CLASSES | TORCH_TENSOR_CLASSES
+SUBMISSION_CLASSES: FrozenSet[str] = DATA_CLASSES | TRAJECTORY_CLASSES
+WORLD_RECORD_CLASSES: FrozenSet[str] = DATA_CLASSES | SHAPELY_CLASSES
+
+
+class UnsafePickleError(pickle.UnpicklingError, ValueError):
+    """A pickle names a class or function outside the allow-list; nothing it names was called.
+
+    ``source`` is the file (or pipe) and ``name`` the refused ``module.qualname``. A ValueError
+    too, so commands that report bad input as ValueError report this one the same way."""
+
+    def __init__(self, source: str, name: str):
+        self.source, self.name = source, name
+        super().__init__(
+            f"{source}: refused to unpickle {name}: it is not on the allow-list of this kind of data file "
+            "(builtin containers and scalars, numpy arrays, dtypes and scalars, and the few classes our and "
+            "OpenScene's files hold: see navsim_wajepa.fileio). A data file is never code: nothing it names "
+            "was imported or called. Do not open it with plain pickle unless you know who wrote it"
+        )
+
+
+def _numpy_core() -> str:
+    return "numpy._core" if int(np.__version__.split(".")[0]) >= 2 else "numpy.core"
+
+
+def _load_storage_weights_only(data: bytes):
+    """``torch.storage._load_from_bytes`` with ``weights_only=True`` (torch's own passes False)."""
+    import torch
+
+    return torch.load(io.BytesIO(data), weights_only=True)
+
+
+def _resolve(module: str, name: str) -> object:
+    """The object an allowed ``module.name`` stands for, from the libraries installed."""
+    if (module, name) == ("torch.storage", "_load_from_bytes"):
+        return _load_storage_weights_only
+    for prefix in ("numpy.core.", "numpy._core."):  # numpy 1 and 2 spell these modules differently
+        if module.startswith(prefix):
+            module = _numpy_core() + "." + module[len(prefix):]
+    target: object = importlib.import_module(module)
+    for part in name.split("."):
+        target = getattr(target, part)
+    return target
+
+
+class RestrictedUnpickler(pickle.Unpickler):
+    """An unpickler that resolves only the names in ``allowed`` (``module.qualname``) and raises
+    ``UnsafePickleError`` naming ``source`` and the class for any other, before importing it.
+
+    ``found`` collects the allowed names the pickle used (``wajepa check-data`` reports them)."""
+
+    def __init__(self, file: IO[bytes], source: str, allowed: FrozenSet[str] = DATA_CLASSES):
+        super().__init__(file)
+        self.source, self.allowed = source, allowed
+        self.found: Set[str] = set()
+
+    def find_class(self, module: str, name: str) -> object:
+        qualified = f"{module}.{name}"
+        if qualified not in self.allowed:
+            raise UnsafePickleError(self.source, qualified)
+        self.found.add(qualified)
+        try:
+            return _resolve(module, name)
+        except (ImportError, AttributeError) as error:
+            raise pickle.UnpicklingError(
+                f"{self.source}: {qualified} is allowed but cannot be imported here ({error}); "
+                "is the library that wrote this file installed?"
+            ) from error
+
+
+def _source_name(file: object, source: Optional[str]) -> str:
+    if source is not None:
+        return source
+    return str(getattr(file, "name", "<pickle stream>"))
+
+
+def load_pickle(file: Union[PathLike, IO[bytes]], allowed: FrozenSet[str] = DATA_CLASSES,
+                source: Optional[str] = None) -> object:
+    """Unpickle a path or a binary file object through ``RestrictedUnpickler``.
+
+    ``source`` names the data in errors (default: the path or the file object's name). A
+    refused name raises ``UnsafePickleError``; a truncated or non-pickle file raises what
+    ``pickle`` raises (``EOFError``, ``pickle.UnpicklingError``), which callers name with the file."""
+    return load_pickle_recording(file, allowed, source)[0]
+
+
+def load_pickle_recording(file: Union[PathLike, IO[bytes]], allowed: FrozenSet[str] = DATA_CLASSES,
+                          source: Optional[str] = None) -> Tuple[object, Set[str]]:
+    """``load_pickle`` that also returns the allowed names the pickle used."""
+    if isinstance(file, (str, Path)):
+        with open(file, "rb") as handle:
+            return load_pickle_recording(handle, allowed, str(file) if source is None else source)
+    unpickler = RestrictedUnpickler(file, _source_name(file, source), allowed)
+    return unpickler.load(), unpickler.found
+
+
+def loads_pickle(data: bytes, allowed: FrozenSet[str] = DATA_CLASSES, source: str = "<pickle bytes>") -> object:
+    """``load_pickle`` of bytes (a message from a pipe, a blob)."""
+    return load_pickle(io.BytesIO(data), allowed, source)
 
 
 # --------------------------------------------------------------------------------------------

@@ -25,6 +25,8 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from ..fileio import DATA_CLASSES, loads_pickle
+
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
 HEIGHT, WIDTH = 450, 800
 DT = 0.25
@@ -117,7 +119,7 @@ class FakeHugsim:
         with open(self.dir / "obs_pipe", "wb") as handle:
             handle.write(pickle.dumps(self.observation()))
         with open(self.dir / "plan_pipe", "rb") as handle:
-            plan = pickle.loads(handle.read())
+            plan = loads_pickle(handle.read(), DATA_CLASSES, source=str(self.dir / "plan_pipe"))
         self.plans.append(plan)
         self.step_index += 1
         if plan is not None:

@@ -39,6 +39,8 @@ from typing import Any, Deque, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
+from ..fileio import DATA_CLASSES, loads_pickle
+
 HUGSIM_TO_NAVSIM_CAMERAS: Dict[str, str] = {
     "CAM_FRONT_LEFT": "cam_l0", "CAM_FRONT": "cam_f0", "CAM_FRONT_RIGHT": "cam_r0", "CAM_BACK": "cam_b0",
 }
@@ -188,9 +190,9 @@ def serve(planner: HugsimPlanner, episode_dir: Path, max_steps: Optional[int] = 
         with open(obs_pipe, "rb") as handle:
             message = handle.read()
         try:
-            payload = pickle.loads(message)
-        except Exception:  # e.g. a numpy-2 pickle read by numpy 1: answer None rather than go silent
-            payload = None
+            payload = loads_pickle(message, DATA_CLASSES, source=f"{obs_pipe} (message {sent})")
+        except Exception:  # a refused class (data is never code), a numpy-2 pickle read by numpy 1, ...:
+            payload = None  # answer None rather than go silent
             _log_error(episode_dir, "could not unpickle the observation")
         if isinstance(payload, str) and payload == "Done":
             return sent

@@ -27,10 +27,10 @@ file, the frame token and the key. The log-level readers (``list_log_files``, ``
 from __future__ import annotations
 
 import os
-import pickle
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Union
 
+from ..fileio import DATA_CLASSES, UnsafePickleError, load_pickle
 from . import (
     CAMERA_FIELD_NAMES,
     HAVE_NAVSIM,
@@ -100,13 +100,17 @@ def list_log_files(logs_path: PathLike) -> List[Path]:
 
 
 def load_log(log_path: PathLike) -> List[FrameDict]:
-    """One log pickle -> its list of frame dicts (checked to be a list of dicts)."""
+    """One log pickle -> its list of frame dicts (checked to be a list of dicts).
+
+    Read with the restricted unpickler: a log that names anything but containers, scalars and
+    numpy data is refused (``UnsafePickleError``, naming the file and the class) unexecuted."""
     log_path = Path(log_path)
     try:
-        with open(log_path, "rb") as file:
-            frames = pickle.load(file)
+        frames = load_pickle(log_path, DATA_CLASSES)
     except FileNotFoundError:
         raise FileNotFoundError(f"OpenScene log not found: {log_path}") from None
+    except UnsafePickleError:
+        raise
     except Exception as error:  # any unpickling failure: truncated file, wrong format, missing class
         raise OpenSceneError(f"cannot read OpenScene log {log_path}: {type(error).__name__}: {error}") from error
     if not isinstance(frames, list) or not all(isinstance(frame, dict) for frame in frames):

@@ -23,7 +23,7 @@ from torch import Tensor
 from torch.utils.data import Dataset
 from tqdm.auto import tqdm
 
-from ..fileio import CameraImageError, atomic_path
+from ..fileio import FEATURE_CACHE_CLASSES, CameraImageError, UnsafePickleError, atomic_path, load_pickle
 
 FeatureTarget = Tuple[Dict[str, Tensor], Dict[str, Tensor]]
 
@@ -59,9 +59,13 @@ def dump_feature_target_to_pickle(path: Path, data: Dict[str, Tensor]) -> None:
 
 
 def load_feature_target_from_pickle(path: Path) -> Dict[str, Tensor]:
+    """One cache file (NAVSIM's format), read with the restricted unpickler: dicts of torch tensors
+    only (their storages loaded ``weights_only``); anything else is refused naming the file."""
     try:
         with gzip.open(path, "rb") as f:
-            return pickle.load(f)
+            return load_pickle(f, FEATURE_CACHE_CLASSES, source=str(path))
+    except UnsafePickleError:
+        raise
     except Exception as exc:
         raise ValueError(f"corrupt cache file {path}: {exc}") from exc
 

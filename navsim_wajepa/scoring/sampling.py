@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from ..devkit import Trajectory
-from ..fileio import atomic_write_bytes, atomic_write_text
+from ..fileio import DATA_CLASSES, atomic_write_bytes, atomic_write_text, load_pickle
 from .errors import ScoringError
 from .navsim_runner import resolved_config_value, scene_loader_class, split_name
 from .plan import FAILURES_FILE, PARTIAL_FILE, SPLIT_TOKENS_FILE, SUBMISSION_FILE, seed_dir
@@ -173,8 +173,7 @@ def load_partial(path: Path, seeds: Sequence[int], tokens: Iterable[str]) -> Dic
     """The poses of an interrupted sampling pass, if it was for exactly these seeds."""
     if not path.is_file():
         return {}
-    with open(path, "rb") as stream:
-        partial = pickle.load(stream)
+    partial = load_pickle(path, DATA_CLASSES)  # {"seeds": [...], "poses": {token: array}}
     if list(partial.get("seeds", [])) != [int(s) for s in seeds]:
         logger.warning("%s was written for seeds %s, not %s: ignored", path, partial.get("seeds"), list(seeds))
         return {}

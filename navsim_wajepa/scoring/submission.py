@@ -10,7 +10,7 @@ from typing import Any, Dict, Optional, Tuple
 import numpy as np
 
 from ..devkit import Trajectory
-from ..fileio import atomic_write_bytes
+from ..fileio import SUBMISSION_CLASSES, atomic_write_bytes, load_pickle
 from .errors import ScoringError
 
 # The dict NAVSIM's run_create_submission_pickle.py pickles, in its key order.
@@ -85,8 +85,8 @@ def read_submission(path: Path) -> Dict[str, Any]:
     path = Path(path)
     if not path.is_file():
         raise ScoringError(f"{path}: no such submission pickle")
-    with open(path, "rb") as stream:
-        submission = pickle.load(stream)  # our own file; unpickling needs the devkit's Trajectory class
+    # our own file: containers, numpy and the devkit's Trajectory / TrajectorySampling, nothing else
+    submission = load_pickle(path, SUBMISSION_CLASSES)
     validate_submission(submission, str(path))
     return submission
 

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import hashlib
 import math
-import pickle
 import zlib
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -18,6 +17,7 @@ import numpy as np
 from shapely import wkb as shapely_wkb
 from shapely.affinity import translate
 
+from navsim_wajepa.fileio import WORLD_RECORD_CLASSES, load_pickle
 from navsim_wajepa.world.geometry import offset_polyline, wrap_angle
 from navsim_wajepa.world.incidents import add_incidents
 from navsim_wajepa.world.locations import DRIVING_LOCATIONS, LOCATION_CRS
@@ -480,7 +480,6 @@ def load_world_geometry(out_dir, split: str, log_name: str) -> Dict[str, object]
     path = Path(out_dir) / "synthetic_world" / split / f"{log_name}.pkl"
     if not path.is_file():
         raise FileNotFoundError(f"no synthetic world record at {path} (expected from write_world)")
-    with open(path, "rb") as f:
-        record = pickle.load(f)
+    record = load_pickle(path, WORLD_RECORD_CLASSES)
     record["drivable_area"] = shapely_wkb.loads(record["drivable_area_wkb"])
     return record

@@ -8,14 +8,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import pickle
 import shutil
 import sys
 import tempfile
 from pathlib import Path
 from typing import List, Optional, Sequence, Tuple
 
-from navsim_wajepa.fileio import atomic_write_text, write_portable_pickle
+from navsim_wajepa.fileio import WORLD_RECORD_CLASSES, atomic_write_text, load_pickle, write_portable_pickle
 from navsim_wajepa.world.logs import build_log_world, make_renderer, render_log, world_record
 from navsim_wajepa.world.maps import write_maps
 from navsim_wajepa.world.render import camera_rig
@@ -229,8 +228,7 @@ def write_world(
             for other_dir in sorted((out / "synthetic_world").glob("*")) if (out / "synthetic_world").is_dir() else []:
                 if other_dir.name != split and other_dir.is_dir():
                     for path in sorted(other_dir.glob("*.pkl")):  # the log records (not situations.json)
-                        with open(path, "rb") as fh:
-                            others.append(pickle.load(fh))
+                        others.append(load_pickle(path, WORLD_RECORD_CLASSES))
             write_maps(tmp / "maps", others + records)
         cfg = tmp / "navsim_config" / "train_test_split"
         (cfg / "scene_filter").mkdir(parents=True)
