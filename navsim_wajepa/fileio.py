@@ -6,6 +6,7 @@ data is never code, see ``RestrictedUnpickler``)."""
 
 from __future__ import annotations
 
+import _compat_pickle
 import contextlib
 import importlib
 import io
@@ -145,10 +146,10 @@ def write_portable_pickle(path, obj: object) -> None:
 # tuple, str, bytes, int, float, bool, None) are pickle opcodes and need no name at all.
 
 #: Builtins that protocols 0-3 name: sets and frozensets (protocol < 4), bytes (protocol < 3
-#: writes ``_codecs.encode(text, "latin1")``), bytearray and complex (any protocol), and the
-#: ``OrderedDict`` of a pickled torch tensor's backward hooks.
+#: writes ``_codecs.encode(text, "latin1")``, and ``bytes()`` when empty), bytearray and complex
+#: (any protocol), and the ``OrderedDict`` of a pickled torch tensor's backward hooks.
 BUILTIN_CLASSES: FrozenSet[str] = frozenset({
-    "builtins.set", "builtins.frozenset", "builtins.bytearray", "builtins.complex",
+    "builtins.set", "builtins.frozenset", "builtins.bytes", "builtins.bytearray", "builtins.complex",
     "_codecs.encode", "collections.OrderedDict",
 })
 
@@ -247,6 +248,12 @@ class RestrictedUnpickler(pickle.Unpickler):
         self.found: Set[str] = set()
 
     def find_class(self, module: str, name: str) -> object:
+        # protocols 0-2 write Python 2's names (``__builtin__.set``); the plain unpickler maps
+        # them to Python 3's inside the ``find_class`` this method replaces, so it is done here
+        if (module, name) in _compat_pickle.NAME_MAPPING:
+            module, name = _compat_pickle.NAME_MAPPING[(module, name)]
+        elif module in _compat_pickle.IMPORT_MAPPING:
+            module = _compat_pickle.IMPORT_MAPPING[module]
         qualified = f"{module}.{name}"
         if qualified not in self.allowed:
             raise UnsafePickleError(self.source, qualified)
