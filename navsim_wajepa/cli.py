@@ -16,6 +16,7 @@ COMMANDS: Dict[str, Tuple[str, str]] = {
     "make-world": ("navsim_wajepa.world.write:make_world_cli", "write a synthetic OpenScene-format world"),
     "pretrain": ("navsim_wajepa.train.pretrain:pretrain_cli", "Stage-1 hybrid future-masked pre-training"),
     "action-stats": ("navsim_wajepa.agent.normalization:action_stats_cli", "compute trajectory normalisation statistics"),
+    "check-data": ("navsim_wajepa.data.check:check_data_cli", "pre-flight check of an OpenScene/NAVSIM data tree (no pickle runs)"),
     "score": ("navsim_wajepa.scoring.cli:score_cli", "10-seed NAVSIM scoring through NAVSIM's evaluator"),
     "stats": ("navsim_wajepa.scoring.score_csv:stats_cli", "seed statistics of NAVSIM score CSVs"),
     "demo": ("navsim_wajepa.demo:demo_cli", "the whole pipeline on the embedded synthetic world (CPU)"),
