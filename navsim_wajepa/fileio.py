@@ -212,6 +212,15 @@ class UnsafePickleError(pickle.UnpicklingError, ValueError):
         )
 
 
+class UnreadablePickleError(pickle.UnpicklingError, ValueError):
+    """A file (or message) is not a whole pickle: truncated, or not a pickle at all. Names ``source``;
+    ``__cause__`` is what ``pickle`` raised (``EOFError`` or "pickle data was truncated" when cut short)."""
+
+    def __init__(self, source: str, error: BaseException):
+        self.source = source
+        super().__init__(f"{source}: not a readable pickle (truncated, or not a pickle): {type(error).__name__}: {error}")
+
+
 def _numpy_core() -> str:
     return "numpy._core" if int(np.__version__.split(".")[0]) >= 2 else "numpy.core"
 
@@ -278,8 +287,8 @@ def load_pickle(file: Union[PathLike, IO[bytes]], allowed: FrozenSet[str] = DATA
     """Unpickle a path or a binary file object through ``RestrictedUnpickler``.
 
     ``source`` names the data in errors (default: the path or the file object's name). A
-    refused name raises ``UnsafePickleError``; a truncated or non-pickle file raises what
-    ``pickle`` raises (``EOFError``, ``pickle.UnpicklingError``), which callers name with the file."""
+    refused name raises ``UnsafePickleError``, a truncated or non-pickle file
+    ``UnreadablePickleError`` (both name ``source``); an unreadable file raises its ``OSError``."""
     return load_pickle_recording(file, allowed, source)[0]
 
 
@@ -290,7 +299,12 @@ def load_pickle_recording(file: Union[PathLike, IO[bytes]], allowed: FrozenSet[s
         with open(file, "rb") as handle:
             return load_pickle_recording(handle, allowed, str(file) if source is None else source)
     unpickler = RestrictedUnpickler(file, _source_name(file, source), allowed)
-    return unpickler.load(), unpickler.found
+    try:
+        return unpickler.load(), unpickler.found
+    except (UnsafePickleError, OSError):
+        raise
+    except Exception as error:  # garbage bytes raise many types: EOFError, UnpicklingError, KeyError, ...
+        raise UnreadablePickleError(unpickler.source, error) from error
 
 
 def loads_pickle(data: bytes, allowed: FrozenSet[str] = DATA_CLASSES, source: str = "<pickle bytes>") -> object:

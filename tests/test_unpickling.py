@@ -11,6 +11,7 @@ import gzip
 import io
 import os
 import pickle
+import re
 import warnings
 from pathlib import Path
 
@@ -23,6 +24,7 @@ from navsim_wajepa.fileio import (
     FEATURE_CACHE_CLASSES,
     SUBMISSION_CLASSES,
     WORLD_RECORD_CLASSES,
+    UnreadablePickleError,
     UnsafePickleError,
     dump_portable_pickle,
     load_pickle,
@@ -170,15 +172,18 @@ def test_world_records_with_shapely_polygons_load():
     assert loaded["network"]["lanes"][1]["polygon"].equals(record["network"]["lanes"][1]["polygon"])
 
 
-def test_truncated_and_non_pickle_files_raise_pickles_own_errors(tmp_path):
+def test_truncated_and_non_pickle_files_are_errors_that_name_the_file(tmp_path):
     path = tmp_path / "half.pkl"
     whole = pickle.dumps([{"a": np.arange(100.0)}])
     path.write_bytes(whole[: len(whole) // 2])
-    with pytest.raises((EOFError, pickle.UnpicklingError)):
+    with pytest.raises(UnreadablePickleError, match=re.escape(str(path))) as caught:
         load_pickle(path)
+    assert "truncated" in str(caught.value.__cause__) or isinstance(caught.value.__cause__, EOFError)
     path.write_bytes(b"\xff\xd8\xff\xe0 a JPEG, not a pickle")
-    with pytest.raises(pickle.UnpicklingError):
+    with pytest.raises(UnreadablePickleError, match=re.escape(str(path))):
         load_pickle(path)
+    with pytest.raises(UnreadablePickleError, match="obs_pipe"):
+        loads_pickle(b"", source="obs_pipe")
 
 
 def unpickling_calls(source: str, filename: str = "<snippet>") -> list:

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, Iterable, Iterator, List, Optional, Sequence, Tuple
 
-from ..fileio import DATA_CLASSES, UnsafePickleError, load_pickle_recording
+from ..fileio import DATA_CLASSES, UnreadablePickleError, UnsafePickleError, load_pickle_recording
 
 MAP_VERSION_FILE = "nuplan-maps-v1.0.json"
 LIDAR = "lidar"
@@ -67,13 +67,14 @@ class Task:
 
 def _load_problem(error: BaseException) -> Tuple[str, str]:
     """(category, detail) of a failed load."""
-    text = f"{type(error).__name__}: {error}"
     if isinstance(error, UnsafePickleError):
         return "refused", f"names {error.name}, not on the allow-list (nothing was run)"
-    if isinstance(error, EOFError) or "truncated" in str(error):
-        return "truncated", text
     if isinstance(error, OSError):
-        return "unreadable", text
+        return "unreadable", f"{type(error).__name__}: {error}"
+    cause = error.__cause__ if isinstance(error, UnreadablePickleError) and error.__cause__ is not None else error
+    text = f"{type(cause).__name__}: {cause}"
+    if isinstance(cause, EOFError) or "truncated" in str(cause):
+        return "truncated", text
     return "not a pickle", text
 
 

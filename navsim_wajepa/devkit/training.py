@@ -63,11 +63,14 @@ def load_feature_target_from_pickle(path: Path) -> Dict[str, Tensor]:
     only (their storages loaded ``weights_only``); anything else is refused naming the file."""
     try:
         with gzip.open(path, "rb") as f:
-            return load_pickle(f, FEATURE_CACHE_CLASSES, source=str(path))
+            data = load_pickle(f, FEATURE_CACHE_CLASSES, source=str(path))
     except UnsafePickleError:
         raise
     except Exception as exc:
         raise ValueError(f"corrupt cache file {path}: {exc}") from exc
+    if not isinstance(data, dict):
+        raise ValueError(f"corrupt cache file {path}: expected a dict of tensors, got {type(data).__name__}")
+    return data
 
 
 def scene_entries(logs) -> List[Tuple[str, str, Callable]]:

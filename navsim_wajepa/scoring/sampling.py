@@ -174,6 +174,9 @@ def load_partial(path: Path, seeds: Sequence[int], tokens: Iterable[str]) -> Dic
     if not path.is_file():
         return {}
     partial = load_pickle(path, DATA_CLASSES)  # {"seeds": [...], "poses": {token: array}}
+    if not isinstance(partial, dict) or not isinstance(partial.get("poses"), dict):
+        raise ScoringError(f"{path}: not a partial sampling file (a dict with 'seeds' and 'poses'), "
+                           f"got {type(partial).__name__}; remove it to sample from the start")
     if list(partial.get("seeds", [])) != [int(s) for s in seeds]:
         logger.warning("%s was written for seeds %s, not %s: ignored", path, partial.get("seeds"), list(seeds))
         return {}

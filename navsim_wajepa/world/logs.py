@@ -481,5 +481,7 @@ def load_world_geometry(out_dir, split: str, log_name: str) -> Dict[str, object]
     if not path.is_file():
         raise FileNotFoundError(f"no synthetic world record at {path} (expected from write_world)")
     record = load_pickle(path, WORLD_RECORD_CLASSES)
+    if not isinstance(record, dict) or "drivable_area_wkb" not in record:
+        raise ValueError(f"{path}: not a synthetic world record (a dict with 'drivable_area_wkb'), got {type(record).__name__}")
     record["drivable_area"] = shapely_wkb.loads(record["drivable_area_wkb"])
     return record

@@ -215,3 +215,71 @@ def test_the_hugsim_client_answers_a_malicious_observation_with_none_logs_it_and
     assert served == [2]
     log = (episode / "wajepa_client_errors.log").read_text()
     assert "could not unpickle the observation" in log and REFUSED in log and "obs_pipe (message 0)" in log
+
+
+# A truncated file and a file of the wrong kind at each file-reading site: an error naming the file.
+# Each row: (name, file name, a well-formed payload of the site's kind, a payload of another kind, reader)
+
+
+def _read_log(path):
+    from navsim_wajepa.devkit.scene_loading import load_log
+
+    return load_log(path)
+
+
+def _read_cache(path):
+    from navsim_wajepa.devkit.training import load_feature_target_from_pickle
+
+    return load_feature_target_from_pickle(path)
+
+
+def _read_world_record(path):
+    from navsim_wajepa.world.logs import load_world_geometry
+
+    return load_world_geometry(path.parents[2], path.parent.name, path.stem)
+
+
+def _read_partial(path):
+    from navsim_wajepa.scoring.sampling import load_partial
+
+    return load_partial(path, [0], ["a" * 16])
+
+
+def _read_submission(path):
+    from navsim_wajepa.scoring.submission import read_submission
+
+    return read_submission(path)
+
+
+BAD_FILES = (
+    ("OpenScene log", "navsim_logs/mini/log.pkl", [{"token": "a" * 16, "x": np.zeros(40)}], {"a": 1}, _read_log),
+    ("feature cache", "cache/log/tok/feature.gz", {"x": np.zeros(40)}, [1, 2], _read_cache),
+    ("world record", "synthetic_world/mini/log.pkl", {"drivable_area_wkb": b"x" * 40}, [1], _read_world_record),
+    ("partial sampling", "partial.pkl", {"seeds": [0], "poses": {"a" * 16: np.zeros((8, 3))}}, [0], _read_partial),
+    ("submission", "submission.pkl", {"team_name": "t", "first_stage_predictions": [{"a": np.zeros(40)}]}, [0],
+     _read_submission),
+)
+
+
+def _write(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.suffix == ".gz":
+        with gzip.open(path, "wb") as f:
+            f.write(data)
+    else:
+        path.write_bytes(data)
+
+
+@pytest.mark.parametrize("name, relative, good, wrong, read", BAD_FILES, ids=[row[0] for row in BAD_FILES])
+def test_a_truncated_file_and_a_file_of_the_wrong_kind_are_each_named(tmp_path, name, relative, good, wrong, read):
+    path = tmp_path / relative
+    whole = pickle.dumps(good)
+    _write(path, whole[: len(whole) // 2])
+    with pytest.raises(Exception) as truncated:
+        read(path)
+    assert str(path) in str(truncated.value), truncated.value
+    _write(path, pickle.dumps(wrong))
+    with pytest.raises(Exception) as wrong_kind:
+        read(path)
+    assert str(path) in str(wrong_kind.value), wrong_kind.value
+    assert not isinstance(wrong_kind.value, (KeyError, AttributeError, TypeError))  # a named error, not a crash
