@@ -106,6 +106,43 @@ def test_numpy_arrays_scalars_and_builtins_load_under_every_protocol(protocol):
     assert found <= DATA_CLASSES and found
 
 
+def openscene_generator_frame(index: int) -> dict:
+    """One frame dict with the value types OpenScene's ``create_openscene_metadata.py`` writes: numpy
+    float64 quaternion components (pyquaternion's ``.w``, ``.x``, ...), the CAN-bus array and views of
+    it, plain floats, (int, bool) traffic-light tuples, an int one-hot, str arrays, None links."""
+    can_bus = np.arange(18, dtype=np.float64)
+    rotation = np.array([1.0, 0.0, 0.0, 0.0])
+    cams = {name: {"data_path": f"log/{name}/{index:016x}.jpg", "sensor2lidar_rotation": np.eye(3),
+                   "sensor2lidar_translation": np.zeros(3), "cam_intrinsic": np.eye(3), "distortion": np.zeros(5)}
+            for name in ("CAM_F0", "CAM_L0", "CAM_R0", "CAM_L1", "CAM_R1", "CAM_L2", "CAM_R2", "CAM_B0")}
+    return {
+        "token": f"{index:016x}", "frame_idx": index, "timestamp": 1_600_000_000_000_000 + index,
+        "log_name": "log", "log_token": "t", "scene_name": "log-0001-scene", "scene_token": "s", "map_location": "sg-one-north",
+        "roadblock_ids": ["1", "2"], "vehicle_name": "v", "can_bus": can_bus, "lidar_path": f"log/MergedPointCloud/{index}.pcd",
+        "lidar2ego_translation": np.array([1.5, 0.0, 1.8]), "lidar2ego_rotation": [rotation[0], rotation[1], rotation[2], rotation[3]],
+        "ego2global_translation": can_bus[:3], "ego2global_rotation": can_bus[3:7],
+        "ego_dynamic_state": [4.0, 0.1, 0.5, 0.0], "traffic_lights": [(2001, False), (2002, True)],
+        "driving_command": np.array([0, 1, 0, 0]), "cams": cams, "sample_prev": None, "sample_next": None,
+        "ego2global": np.eye(4), "lidar2ego": np.eye(4), "lidar2global": np.eye(4),
+        "anns": {"gt_boxes": np.zeros((2, 7)), "gt_names": np.array(["vehicle", "pedestrian"]),
+                 "gt_velocity_3d": np.zeros((2, 3)), "instance_tokens": ["i0", "i1"], "track_tokens": ["t0", "t1"]},
+    }
+
+
+def test_an_openscene_log_as_the_openscene_generator_writes_it_loads_through_the_log_reader(tmp_path):
+    from navsim_wajepa.devkit.scene_loading import load_log
+
+    frames = [openscene_generator_frame(i) for i in range(3)]
+    assert type(frames[0]["lidar2ego_rotation"][0]) is np.float64
+    path = tmp_path / "log.pkl"
+    path.write_bytes(pickle.dumps(frames, protocol=pickle.HIGHEST_PROTOCOL))  # as the generator dumps
+    loaded = load_log(path)
+    assert [f["token"] for f in loaded] == [f["token"] for f in frames]
+    assert type(loaded[1]["lidar2ego_rotation"][0]) is np.float64 and loaded[1]["traffic_lights"] == [(2001, False), (2002, True)]
+    assert (loaded[2]["ego2global_rotation"] == frames[2]["ego2global_rotation"]).all()
+    assert loaded[0]["anns"]["gt_names"].tolist() == ["vehicle", "pedestrian"]
+
+
 def test_a_numpy_1_pickle_loads_under_numpy_2_and_the_reverse_spelling_too():
     # protocol 2 names globals as text lines, so the other major's module spelling can be written in
     payload = {"a": np.arange(3.0), "s": np.float64(1.5)}
