@@ -121,6 +121,7 @@ def test_refused_truncated_non_pickle_wrong_kind_and_stray_files_are_each_named(
     (logs / "half.pkl").write_bytes(whole[: len(whole) // 2])
     (logs / "photo.pkl").write_bytes(b"\xff\xd8\xff\xe0 not a pickle")
     (logs / "record.pkl").write_bytes(pickle.dumps({"log_name": "a world record, not a log"}))
+    (logs / "oddcams.pkl").write_bytes(pickle.dumps([{"token": "a" * 16, "cams": "CAM_F0", "map_location": "x"}]))
     (logs / "README.txt").write_text("NAVSIM's SceneLoader opens this file too\n")
     (logs / "subfolder").mkdir()
     rc, out, _ = run(capsys, tmp_path, "--jobs", "2")
@@ -129,10 +130,11 @@ def test_refused_truncated_non_pickle_wrong_kind_and_stray_files_are_each_named(
     assert field(out, "truncated") == "1" and f"{logs / 'half.pkl'}:" in out
     assert field(out, "not a pickle") == "2"  # the JPEG and the README
     assert f"{logs / 'photo.pkl'}:" in out and f"{logs / 'README.txt'}:" in out
-    assert field(out, "wrong kind") == "1"
+    assert field(out, "wrong kind") == "2"
+    assert f"{logs / 'oddcams.pkl'}: unexpected content: AttributeError" in out
     assert f"{logs / 'record.pkl'}: an OpenScene log must be a list of frame dicts, got dict" in out
     assert f"{logs / 'subfolder'}: not a file" in out
-    assert field(out, "logs") == "6 files, 14 frames"  # the five bad files are counted, with no frames
+    assert field(out, "logs") == "7 files, 15 frames"  # the bad files are counted (oddcams has one frame)
 
 
 def test_a_missing_camera_image_is_named_with_its_camera(tmp_path, capsys):

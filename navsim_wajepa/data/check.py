@@ -29,6 +29,7 @@ import os
 import sys
 from collections import Counter
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, Iterable, Iterator, List, Optional, Sequence, Tuple
@@ -138,6 +139,15 @@ def check_file(task: Task) -> FileResult:
     if shape is not None:
         result.problem, result.detail = "wrong kind", shape
         return result
+    try:
+        _check_references(task, data, result)
+    except Exception as error:  # e.g. a frame whose "cams" is not a dict: a finding, not a crash of the pool
+        result.problem, result.detail = "wrong kind", f"unexpected content: {type(error).__name__}: {error}"
+    return result
+
+
+def _check_references(task: Task, data: object, result: FileResult) -> None:
+    """Fill in the frames, locations and sensor blobs of a file that loaded as the right kind."""
     if task.kind == "log":
         frames = data
         references = _log_references(frames)
@@ -159,7 +169,6 @@ def check_file(task: Task) -> FileResult:
         elif task.decode and sensor != LIDAR and not _decodes(path):
             result.undecodable.append(str(relative))
     result.missing_by_sensor = dict(missing_by_sensor)
-    return result
 
 
 # ------------------------------------------------------------------------------------- the tree
@@ -358,6 +367,9 @@ def check_data_cli(argv: Optional[List[str]] = None) -> int:
     except KeyboardInterrupt:
         print("wajepa check-data: interrupted; nothing was written", file=sys.stderr)
         return 130
+    except BrokenProcessPool as error:  # a worker killed (out of memory?): no summary can be trusted
+        print(f"wajepa check-data: error: a worker process died ({error}); try fewer --jobs", file=sys.stderr)
+        return 1
     summary, wrong = summarize(args.root, args.split, folders, results, listing_problems,
                                maps_root(args.root, args.maps), args.decode)
     print(summary)

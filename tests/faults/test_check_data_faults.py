@@ -86,3 +86,14 @@ def test_an_interrupted_check_exits_130_and_leaves_the_tree_untouched(tree, caps
     captured = capsys.readouterr()
     assert "interrupted; nothing was written" in captured.err and "result:" not in captured.out
     assert len(calls) == 2 and snapshot(tree) == before
+
+
+def _a_worker_that_dies(task):
+    os._exit(3)  # as the kernel's out-of-memory killer would end it
+
+
+def test_a_worker_that_dies_is_an_error_not_a_summary(tree, capsys, monkeypatch):
+    monkeypatch.setattr(check, "check_file", _a_worker_that_dies)
+    assert check_data_cli([str(tree), "--jobs", "2", "--no-progress"]) == 1
+    captured = capsys.readouterr()
+    assert "a worker process died" in captured.err and "result:" not in captured.out
