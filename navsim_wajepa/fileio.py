@@ -221,6 +221,10 @@ class UnreadablePickleError(pickle.UnpicklingError, ValueError):
         super().__init__(f"{source}: not a readable pickle (truncated, or not a pickle): {type(error).__name__}: {error}")
 
 
+class AllowedClassMissingError(pickle.UnpicklingError, ValueError):
+    """An allowed name that does not import here (e.g. NAVSIM's ``Trajectory`` without the devkit)."""
+
+
 def _numpy_core() -> str:
     return "numpy._core" if int(np.__version__.split(".")[0]) >= 2 else "numpy.core"
 
@@ -270,7 +274,7 @@ class RestrictedUnpickler(pickle.Unpickler):
         try:
             return _resolve(module, name)
         except (ImportError, AttributeError) as error:
-            raise pickle.UnpicklingError(
+            raise AllowedClassMissingError(
                 f"{self.source}: {qualified} is allowed but cannot be imported here ({error}); "
                 "is the library that wrote this file installed?"
             ) from error
@@ -301,7 +305,7 @@ def load_pickle_recording(file: Union[PathLike, IO[bytes]], allowed: FrozenSet[s
     unpickler = RestrictedUnpickler(file, _source_name(file, source), allowed)
     try:
         return unpickler.load(), unpickler.found
-    except (UnsafePickleError, OSError):
+    except (UnsafePickleError, AllowedClassMissingError, OSError):
         raise
     except Exception as error:  # garbage bytes raise many types: EOFError, UnpicklingError, KeyError, ...
         raise UnreadablePickleError(unpickler.source, error) from error

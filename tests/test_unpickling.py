@@ -24,6 +24,7 @@ from navsim_wajepa.fileio import (
     FEATURE_CACHE_CLASSES,
     SUBMISSION_CLASSES,
     WORLD_RECORD_CLASSES,
+    AllowedClassMissingError,
     UnreadablePickleError,
     UnsafePickleError,
     dump_portable_pickle,
@@ -187,6 +188,13 @@ def test_a_tensor_storage_that_hides_a_command_is_refused(tmp_path):
     with pytest.raises(pickle.UnpicklingError):
         loads_pickle(pickle.dumps({"x": Storage()}), FEATURE_CACHE_CLASSES)
     assert not marker.exists()
+
+
+def test_an_allowed_class_that_does_not_import_here_is_named_as_such():
+    data = b"\x80\x04cnavsim_wajepa.devkit.standins\nNoSuchTrajectory\n)\x81."
+    allowed = SUBMISSION_CLASSES | {"navsim_wajepa.devkit.standins.NoSuchTrajectory"}
+    with pytest.raises(AllowedClassMissingError, match=r"submission\.pkl: .*NoSuchTrajectory is allowed but cannot be imported"):
+        loads_pickle(data, allowed, source="submission.pkl")
 
 
 def test_submissions_with_devkit_trajectories_load():
