@@ -41,8 +41,9 @@ def test_every_preset_is_found():
 def test_the_default_yaml_restates_the_dataclass_defaults_exactly():
     block = agent_preset_overrides("wa_jepa_agent")
     assert set(block) <= SETTABLE, sorted(set(block) - SETTABLE)
+    # compared as the dataclass resolves them (cameras: null is the default camera list)
     differing = {key: (value, getattr(DEFAULTS, key)) for key, value in block.items()
-                 if _comparable(value) != _comparable(getattr(DEFAULTS, key))}
+                 if _comparable(getattr(WAJEPAAgentConfig(**{key: value}), key)) != _comparable(getattr(DEFAULTS, key))}
     assert differing == {}
 
 
@@ -68,7 +69,7 @@ def test_every_model_field_is_an_agent_field_with_the_same_default():
 
 def test_derived_model_fields_cannot_be_set_on_the_agent():
     for name in ("stage", "num_cameras", "masking", "encoder_config_path", "action_dim", "ego_state_dim"):
-        with pytest.raises(TypeError):
+        with pytest.raises(ValueError, match=f"{name} cannot be set"):
             WAJEPAAgentConfig(**{name: 1})
     config = WAJEPAAgentConfig(cameras=("cam_f0", "cam_b0"))
     model = config.model_config()
@@ -107,3 +108,43 @@ def test_num_action_steps_must_match_the_trajectory_sampling():
 
     with pytest.raises(ValueError, match="num_action_steps=8 but trajectory_sampling has 6"):
         WAJEPAAgent(TrajectorySampling(num_poses=6, interval_length=0.5), tiny_agent_config())
+
+
+def test_num_cameras_is_refused_with_a_message_that_says_to_set_cameras():
+    with pytest.raises(ValueError, match=r"num_cameras cannot be set.*set cameras, e.g. agent.config.cameras="):
+        WAJEPAAgentConfig(num_cameras=3)
+
+
+def test_every_camera_default_is_the_one_constant():
+    import inspect
+
+    from navsim_wajepa.data.cameras import CAMERA_ORDER, stack_cameras
+    from navsim_wajepa.data.clips import ClipIndex
+    from navsim_wajepa.devkit import MODEL_CAMERA_ORDER as exported
+    from navsim_wajepa.devkit.scene_loading import default_sensor_config
+    from navsim_wajepa.model.predictor_config import PredictorConfig
+    from navsim_wajepa.vehicle import MODEL_CAMERA_ORDER
+
+    assert exported is CAMERA_ORDER is MODEL_CAMERA_ORDER
+    assert DEFAULTS.cameras == MODEL_CAMERA_ORDER and WAJEPAAgentConfig(cameras=None).cameras == MODEL_CAMERA_ORDER
+    assert WAJEPAConfig().num_cameras == PredictorConfig().num_cameras == len(MODEL_CAMERA_ORDER)
+    for function, name in ((ClipIndex.__init__, "camera_names"), (stack_cameras, "camera_names"),
+                           (default_sensor_config, "camera_names")):
+        assert inspect.signature(function).parameters[name].default is MODEL_CAMERA_ORDER, function
+    sensors = default_sensor_config()
+    assert [name for name in MODEL_CAMERA_ORDER if getattr(sensors, name)] == list(MODEL_CAMERA_ORDER)
+    # the yamls do not restate the list: null is the constant
+    assert agent_preset_overrides("wa_jepa_agent")["cameras"] is None
+    import navsim_wajepa.configs
+
+    stage1 = OmegaConf.load(Path(navsim_wajepa.configs.__file__).parent / "pretrain.yaml")
+    assert stage1.data.cameras is None
+
+
+@pytest.mark.parametrize("cameras, message", [
+    (("cam_f0", "cam_f0"), "listed more than once"), (("cam_x",), "not among NAVSIM's cameras"),
+    ((), "none given"), ("cam_f0", "got the string"),
+])
+def test_a_bad_camera_list_is_an_error_naming_the_field(cameras, message):
+    with pytest.raises(ValueError, match=f"agent config cameras: .*{message}|agent config cameras: {message}"):
+        WAJEPAAgentConfig(cameras=cameras)

@@ -20,7 +20,7 @@ config:
   encoder_arch: vit_large
   activation_checkpointing: true
   blind: false                  # study control: true replaces every image by constant grey (wa_jepa_agent_blind)
-  cameras: [cam_l0, cam_f0, cam_r0, cam_b0]
+  cameras: null                 # null: MODEL_CAMERA_ORDER (navsim_wajepa/vehicle.py) = [cam_l0, cam_f0, cam_r0, cam_b0], in model order
   history_frames: 4
   future_frames: 8
   image_size: [256, 512]

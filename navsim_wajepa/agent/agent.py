@@ -18,6 +18,7 @@ import pytorch_lightning as pl
 import torch
 from torch import Tensor
 
+from ..data.camera_list import check_checkpoint_cameras
 from ..data.cameras import decode_jpeg_payload
 from ..devkit import (
     CAMERA_FIELD_NAMES,
@@ -31,7 +32,7 @@ from ..devkit import (
 from ..model.checkpoint import CheckpointError, load_lightning_state, load_state_strictly
 from ..model.image_encoders import transformers_version
 from ..model.wajepa import WAJEPA
-from ..train.callbacks import SOFTWARE_KEY, EMATargetCallback, LossTermsCallback
+from ..train.callbacks import SOFTWARE_KEY, CameraListCallback, EMATargetCallback, LossTermsCallback
 from ..train.optim import build_optimizer
 from .config import WAJEPAAgentConfig
 from .features import WAJEPAFeatureBuilder
@@ -83,7 +84,7 @@ class WAJEPAAgent(AbstractAgent):
         return "wa_jepa_agent"
 
     def get_sensor_config(self) -> SensorConfig:
-        """The 4 cameras at the history frames, plus the future frames the target builder
+        """The configured cameras (``config.cameras``) at the history frames, plus the future frames the target builder
         reads (absolute frame indices in the scene: NAVSIM's convention); no lidar."""
         cfg = self._config
         frames = list(range(cfg.history_frames))
@@ -107,6 +108,7 @@ class WAJEPAAgent(AbstractAgent):
         ckpt, state = load_lightning_state(self._checkpoint_path, "agent.", keep_unprefixed=True)
         # Built only for training: an agent constructed with a checkpoint has no target encoder.
         state = {k: v for k, v in state.items() if not k.startswith(TARGET_ENCODER_PREFIX)}
+        check_checkpoint_cameras(ckpt, self._config.cameras, f"checkpoint {self._checkpoint_path}")
         self._check_normalisation(state)
         try:
             load_state_strictly(self, state, f"checkpoint {self._checkpoint_path}")
@@ -167,7 +169,8 @@ class WAJEPAAgent(AbstractAgent):
 
     def get_training_callbacks(self) -> List[pl.Callback]:
         cfg = self._config
-        return [EMATargetCallback(cfg.ema_momentum_start, cfg.ema_momentum_end), LossTermsCallback()]
+        return [EMATargetCallback(cfg.ema_momentum_start, cfg.ema_momentum_end), LossTermsCallback(),
+                CameraListCallback(cfg.cameras)]
 
     def compute_trajectory(self, agent_input: AgentInput) -> Trajectory:
         """Like NAVSIM's default, but on the model's device, under autocast on CUDA, with the
@@ -229,20 +232,23 @@ class WAJEPAAgent(AbstractAgent):
         a Stage-1 checkpoint, else released V-JEPA 2 encoder weights, else random."""
         cfg = self._config
         if cfg.stage1_checkpoint:
-            load_stage1_into(self.model, cfg.stage1_checkpoint)
+            load_stage1_into(self.model, cfg.stage1_checkpoint, cfg.cameras)
         elif cfg.encoder_checkpoint:
             self.model.load_pretrained_encoder(cfg.encoder_checkpoint, key=cfg.encoder_checkpoint_key)
             logger.info("initialised the encoder from %s [%s]", cfg.encoder_checkpoint, cfg.encoder_checkpoint_key)
 
 
-def load_stage1_into(model: WAJEPA, path: str) -> None:
+def load_stage1_into(model: WAJEPA, path: str, cameras: Optional[Sequence[str]] = None) -> None:
     """Initialise a Stage-2 model from a ``wajepa pretrain`` checkpoint (keys ``model.*``).
 
     Everything Stage 1 trained must match (encoder, target encoder, mask token, predictor context and
     future streams); only the Stage-2 action stream is new and stays at its initialisation. In the
     cascaded ablation the Stage-1 predictor is the separate future predictor (``cascade_future``) and the
-    action predictor is new; without a future objective (action-only cascade) only the encoders are used."""
-    _, state = load_lightning_state(path, "model.")
+    action predictor is new; without a future objective (action-only cascade) only the encoders are used.
+    ``cameras`` (the agent's list; None: not checked) must be the list, in order, Stage 1 was trained with."""
+    ckpt, state = load_lightning_state(path, "model.")
+    if cameras is not None:
+        check_checkpoint_cameras(ckpt, cameras, f"Stage-1 checkpoint {path}")
     if model.target_encoder is None:
         state = {k: v for k, v in state.items() if not k.startswith("target_encoder.")}
     cascaded = model.cfg.stage2_design == "cascaded"

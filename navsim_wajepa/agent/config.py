@@ -21,8 +21,10 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Tuple
 
+from ..data.camera_list import resolve_cameras
 from ..model.masking import MaskingConfig
 from ..model.wajepa import WAJEPAConfig
+from ..vehicle import MODEL_CAMERA_ORDER
 
 # Paper: "a fixed set of 10 seeds"; the paper does not list them, ours are 0..9.
 DEFAULT_SEEDS: Tuple[int, ...] = tuple(range(10))
@@ -43,19 +45,32 @@ def _agent_config_dir() -> Path:
 AGENT_CONFIG_DIR = _agent_config_dir()
 
 
+# The model fields the agent derives, and what to set instead (the message of a refused override).
+DERIVED_FIELDS: Dict[str, str] = {
+    "stage": "stage is 2 (Stage 1 is `wajepa pretrain`)",
+    "num_cameras": "num_cameras is len(cameras): set cameras, e.g. agent.config.cameras=[cam_l0,cam_f0,cam_r0] "
+                   "(the model sees them in that order)",
+    "masking": "masking is Full-mask in Stage 2 (Stage 1's masking is pretrain.yaml's model.masking)",
+    "encoder_config_path": "encoder_config_path is encoder_checkpoint for an image encoder family",
+    "action_dim": "action_dim is 3 (x, y, heading of NAVSIM's poses)",
+    "ego_state_dim": "ego_state_dim is 8 (velocity, acceleration, driving command)",
+}
+
+
 @dataclass
 class WAJEPAAgentConfig(WAJEPAConfig):
     # -- model fields the agent derives (see the module docstring); every other field of
     #    WAJEPAConfig is inherited with its default and meaning
     stage: int = field(default=2, init=False)
-    num_cameras: int = field(default=4, init=False)
+    num_cameras: int = field(default=len(MODEL_CAMERA_ORDER), init=False)
     masking: MaskingConfig = field(default_factory=lambda: MaskingConfig(strategy="full"), init=False)
     encoder_config_path: Optional[str] = field(default=None, init=False)
     action_dim: int = field(default=3, init=False)
     ego_state_dim: int = field(default=8, init=False)
 
-    # -- cameras (the model sees them in this order)
-    cameras: Tuple[str, ...] = ("cam_l0", "cam_f0", "cam_r0", "cam_b0")
+    # -- cameras (the model sees them in this order; None: MODEL_CAMERA_ORDER, the one default).
+    #    Checkpoints record the list, and loading one trained with another list or order is an error.
+    cameras: Optional[Tuple[str, ...]] = MODEL_CAMERA_ORDER
 
     # -- initialisation (applied at construction: NAVSIM never calls initialize() in training)
     encoder_checkpoint: Optional[str] = None  # V-JEPA 2 .pt or HF dir / .safetensors; image families: their HF dir
@@ -85,13 +100,17 @@ class WAJEPAAgentConfig(WAJEPAConfig):
     eval_seeds: Tuple[int, ...] = DEFAULT_SEEDS
     autocast_dtype: Optional[str] = "bfloat16"  # on CUDA; None disables autocast
 
-    def __post_init__(self) -> None:
-        self.cameras = tuple(self.cameras)
-        from ..devkit import CAMERA_FIELD_NAMES
+    def __new__(cls, *args: Any, **kwargs: Any) -> WAJEPAAgentConfig:
+        # The dataclass __init__ would answer a derived field with a bare TypeError ("unexpected keyword
+        # argument"); say what to set instead. __new__ sees the same arguments before __init__ does.
+        derived = sorted(set(kwargs) & set(DERIVED_FIELDS))
+        if derived:
+            raise ValueError(f"agent config: {', '.join(derived)} cannot be set, the agent derives "
+                             f"{'them' if len(derived) > 1 else 'it'}: " + "; ".join(DERIVED_FIELDS[name] for name in derived))
+        return super().__new__(cls)
 
-        unknown = [c for c in self.cameras if c not in CAMERA_FIELD_NAMES]
-        if unknown or not self.cameras:
-            raise ValueError(f"cameras: {unknown or 'none given'} not among NAVSIM's cameras {list(CAMERA_FIELD_NAMES)}")
+    def __post_init__(self) -> None:
+        self.cameras = resolve_cameras(self.cameras, "agent config cameras")
         self.num_cameras = len(self.cameras)
         # An image encoder's architecture is its checkpoint's config.json (read at construction; the
         # weights themselves are loaded only when training starts from it).

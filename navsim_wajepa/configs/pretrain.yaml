@@ -7,7 +7,7 @@ resume: null                     # a .ckpt to resume from (exact: same losses as
 data:
   root: ???                      # $OPENSCENE_DATA_ROOT (navsim_logs/ and sensor_blobs/ below it)
   split: trainval
-  cameras: [cam_l0, cam_f0, cam_r0, cam_b0]
+  cameras: null                  # null: MODEL_CAMERA_ORDER (navsim_wajepa/vehicle.py), in model order; must equal Stage 2's
   history_frames: 4
   future_frames: 8
   image_size: [256, 512]

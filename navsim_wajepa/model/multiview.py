@@ -23,6 +23,7 @@ import torch
 from torch import nn
 
 from navsim_wajepa.model.encoder import VJEPA2Encoder
+from navsim_wajepa.vehicle import MODEL_CAMERA_ORDER
 
 # V-JEPA 2 pre-processing: scale to [0, 1], then ImageNet normalisation.
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -40,7 +41,7 @@ class MultiViewEncoder(nn.Module):
     def __init__(
         self,
         backbone: VJEPA2Encoder,
-        num_cameras: int = 4,
+        num_cameras: int = len(MODEL_CAMERA_ORDER),
         max_time_tokens: int = 8,
         mean: Sequence[float] = IMAGENET_MEAN,
         std: Sequence[float] = IMAGENET_STD,

@@ -6,6 +6,8 @@ import math
 from dataclasses import dataclass
 from typing import Tuple
 
+from ..vehicle import MODEL_CAMERA_ORDER
+
 ACTION_CONDITIONINGS = ("tokens+modulation", "tokens")
 
 
@@ -20,7 +22,7 @@ class PredictorConfig:
     mlp_ratio: float = 4.0
     scene_dim: int = 1024  # encoder width D of Z_ctx / Z_cond (scene projector input)
     target_dim: int = 1024  # width of the latent targets Z* (= D)
-    num_cameras: int = 4
+    num_cameras: int = len(MODEL_CAMERA_ORDER)
     context_grid: Tuple[int, int, int] = (2, 16, 32)  # (T'h, H', W')
     future_grid: Tuple[int, int, int] = (4, 16, 32)  # (T'f, H', W')
     causal_context: bool = False  # False: full joint attention (paper); True: causal context with K/V cache

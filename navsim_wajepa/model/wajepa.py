@@ -31,6 +31,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ..vehicle import MODEL_CAMERA_ORDER
 from . import cascaded
 from . import encoder as encoder_lib
 from .checkpoint import load_vjepa2_encoder
@@ -60,7 +61,7 @@ class WAJEPAConfig:
     # Study control, not a paper setting: every camera image is replaced by a constant grey before the
     # encoder (training targets included), so the model sees only the ego state and history poses.
     blind: bool = False
-    num_cameras: int = 4
+    num_cameras: int = len(MODEL_CAMERA_ORDER)  # the agent and Stage 1 derive it from their camera list
     history_frames: int = 4
     future_frames: int = 8
     image_size: Tuple[int, int] = (256, 512)  # (H, W)

@@ -13,6 +13,7 @@ from typing import Any
 import pytorch_lightning as pl
 import torch
 
+from ..data.camera_list import check_checkpoint_cameras, record_cameras
 from ..model.image_encoders import transformers_version
 from ..model.wajepa import ema_momentum
 
@@ -76,3 +77,17 @@ class LossTermsCallback(pl.Callback):
                            batch_idx: int) -> None:
         for name, value in getattr(_holder(pl_module), "last_logs", {}).items():
             pl_module.log(f"train/{name}", value, on_step=True, on_epoch=True)
+
+
+class CameraListCallback(pl.Callback):
+    """Records the agent's camera list, in order, in every Stage-2 checkpoint NAVSIM writes, and
+    refuses to resume a fit from one trained with another list or order (``data.camera_list``)."""
+
+    def __init__(self, cameras):
+        self.cameras = tuple(cameras)
+
+    def on_save_checkpoint(self, trainer: pl.Trainer, pl_module: pl.LightningModule, checkpoint: dict) -> None:
+        record_cameras(checkpoint, self.cameras)
+
+    def on_load_checkpoint(self, trainer: pl.Trainer, pl_module: pl.LightningModule, checkpoint: dict) -> None:
+        check_checkpoint_cameras(checkpoint, self.cameras, "the Stage-2 checkpoint to resume")

@@ -24,6 +24,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torch.utils.data import DataLoader, Sampler, Subset
 
+from ..data.camera_list import check_checkpoint_cameras, record_cameras, resolve_cameras
 from ..data.clips import ClipDataset, ClipIndex
 from ..devkit.scene_loading import list_log_files
 from ..model.checkpoint import load_lightning_state, load_state_strictly
@@ -35,11 +36,21 @@ from .optim import build_optimizer
 logger = logging.getLogger(__name__)
 
 
+# Model fields Stage 1 derives from its data block (a model.<field> override would be a bare TypeError).
+DATA_DERIVED = {"num_cameras": "cameras", "history_frames": "history_frames", "future_frames": "future_frames",
+                "image_size": "image_size"}
+
+
 def stage1_model_config(model_cfg: Dict[str, Any], data_cfg: Dict[str, Any]) -> WAJEPAConfig:
     model_cfg = dict(model_cfg)
+    derived = sorted(set(model_cfg) & (set(DATA_DERIVED) | {"stage"}))
+    if derived:
+        raise ValueError(f"pretrain config: model.{', model.'.join(derived)} cannot be set: Stage 1 derives "
+                         + ", ".join(f"{name} from data.{DATA_DERIVED[name]}" if name in DATA_DERIVED else "stage (1)"
+                                     for name in derived))
     masking = MaskingConfig(**dict(model_cfg.pop("masking", {}) or {}))
     return WAJEPAConfig(
-        stage=1, masking=masking, num_cameras=len(data_cfg["cameras"]), history_frames=data_cfg["history_frames"],
+        stage=1, masking=masking, num_cameras=len(resolve_cameras(data_cfg["cameras"], "data.cameras")), history_frames=data_cfg["history_frames"],
         future_frames=data_cfg["future_frames"], image_size=tuple(data_cfg["image_size"]), **model_cfg,
     )
 
@@ -49,9 +60,13 @@ class Stage1Module(pl.LightningModule):
 
     def __init__(self, model_cfg: WAJEPAConfig, optim: Dict[str, Any], seed: int = 0,
                  encoder_checkpoint: Optional[str] = None, encoder_checkpoint_key: str = "encoder",
-                 temporal_topk: float = 64):
+                 temporal_topk: float = 64, cameras: Optional[List[str]] = None):
         super().__init__()
         self.model_cfg = model_cfg
+        self.cameras = resolve_cameras(cameras, "data.cameras")  # recorded in every checkpoint, in order
+        if len(self.cameras) != model_cfg.num_cameras:
+            raise ValueError(f"Stage 1: {len(self.cameras)} cameras {list(self.cameras)} for a model of "
+                             f"num_cameras={model_cfg.num_cameras}")
         self.optim = dict(optim)
         self.seed = int(seed)
         self.temporal_topk = temporal_topk
@@ -106,6 +121,11 @@ class Stage1Module(pl.LightningModule):
     def on_save_checkpoint(self, checkpoint: Dict[str, Any]) -> None:
         # The model config travels with the weights, so a checkpoint can be rebuilt alone.
         checkpoint["wajepa_model_config"] = self.model_cfg.to_dict()
+        record_cameras(checkpoint, self.cameras)
+
+    def on_load_checkpoint(self, checkpoint: Dict[str, Any]) -> None:
+        # Resuming with the camera list reordered would swap the camera embeddings without a shape error.
+        check_checkpoint_cameras(checkpoint, self.cameras, "the Stage-1 checkpoint to resume")
 
     @staticmethod
     def load_model(path: str) -> WAJEPA:
@@ -240,10 +260,11 @@ def run_pretrain(cfg: DictConfig) -> Dict[str, Any]:
     """Train Stage 1 from a composed config; returns the checkpoint path and the losses."""
     pl.seed_everything(int(cfg.seed), workers=True)
     data_cfg = OmegaConf.to_container(cfg.data, resolve=True)
+    data_cfg["cameras"] = list(resolve_cameras(data_cfg.get("cameras"), "data.cameras"))
     model_cfg = stage1_model_config(OmegaConf.to_container(cfg.model, resolve=True), data_cfg)
     module = Stage1Module(model_cfg, OmegaConf.to_container(cfg.optim, resolve=True), seed=int(cfg.seed),
                           encoder_checkpoint=cfg.init.encoder_checkpoint,
-                          encoder_checkpoint_key=cfg.init.encoder_checkpoint_key)
+                          encoder_checkpoint_key=cfg.init.encoder_checkpoint_key, cameras=data_cfg["cameras"])
     datamodule = ClipDataModule(**data_cfg, seed=int(cfg.seed))
     out_dir = Path(cfg.output_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
