@@ -34,6 +34,7 @@ from ..model.image_encoders import transformers_version
 from ..model.wajepa import WAJEPA
 from ..train.callbacks import SOFTWARE_KEY, CameraListCallback, EMATargetCallback, LossTermsCallback
 from ..train.optim import build_optimizer
+from .cache_fingerprint import CacheFingerprintCallback
 from .config import WAJEPAAgentConfig
 from .features import WAJEPAFeatureBuilder
 from .normalization import ActionNormalizer, validate_action_stats
@@ -170,7 +171,7 @@ class WAJEPAAgent(AbstractAgent):
     def get_training_callbacks(self) -> List[pl.Callback]:
         cfg = self._config
         return [EMATargetCallback(cfg.ema_momentum_start, cfg.ema_momentum_end), LossTermsCallback(),
-                CameraListCallback(cfg.cameras)]
+                CameraListCallback(cfg.cameras), CacheFingerprintCallback(cfg)]
 
     def compute_trajectory(self, agent_input: AgentInput) -> Trajectory:
         """Like NAVSIM's default, but on the model's device, under autocast on CUDA, with the

@@ -10,6 +10,8 @@ Features (one builder, cache file ``wa_jepa_feature.gz``):
   current frame.
 - ``history_actions``: float32 ``[H_frames, 3]`` = the history poses (x, y, heading) in the
   current ego frame (the last one is (0, 0, 0)).
+- ``wa_jepa_feature_fingerprint``: uint8 ``[2048]``, the settings that shaped these features
+  (``cache_fingerprint.py``), so that a cache built with others is refused, not read.
 
 Everything is cast explicitly: NAVSIM's training path (``Scene.get_agent_input``) gives float64
 poses and its evaluation path (``AgentInput.from_scene_dict_list``) float32.
@@ -25,6 +27,7 @@ from torch import Tensor
 
 from ..data.cameras import encode_jpeg_payload, stack_camera_frames
 from ..devkit import AbstractFeatureBuilder, AgentInput
+from .cache_fingerprint import FEATURE_BUILDER_NAME, encode_fingerprint, feature_settings, fingerprint_key
 from .config import WAJEPAAgentConfig
 
 
@@ -62,9 +65,10 @@ class WAJEPAFeatureBuilder(AbstractFeatureBuilder):
 
     def __init__(self, config: WAJEPAAgentConfig):
         self._config = config
+        self._fingerprint = encode_fingerprint(feature_settings(config))
 
     def get_unique_name(self) -> str:
-        return "wa_jepa_feature"
+        return FEATURE_BUILDER_NAME
 
     def compute_features(self, agent_input: AgentInput) -> Dict[str, Tensor]:
         cfg = self._config
@@ -75,6 +79,7 @@ class WAJEPAFeatureBuilder(AbstractFeatureBuilder):
         features: Dict[str, Tensor] = camera_features("cameras", clips, cfg)
         features["ego_state"] = torch.from_numpy(ego_state_vector(agent_input.ego_statuses[-1]))
         features["history_actions"] = torch.from_numpy(history_poses(agent_input, cfg.history_frames))
+        features[fingerprint_key(FEATURE_BUILDER_NAME)] = self._fingerprint.clone()
         return features
 
 

@@ -7,6 +7,8 @@
 - ``future_cameras`` (or its JPEG payload): uint8 ``[C, 8, 3, 256, 512]``, the future frames of
   the same cameras, from which the EMA target encoder builds the latent targets Z*. Only when
   the model has a future objective (``future_objective != none``).
+- ``wa_jepa_target_fingerprint``: uint8 ``[2048]``, the settings that shaped these targets
+  (``cache_fingerprint.py``).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from torch import Tensor
 
 from ..data.cameras import stack_camera_frames
 from ..devkit import AbstractTargetBuilder, Scene
+from .cache_fingerprint import TARGET_BUILDER_NAME, encode_fingerprint, fingerprint_key, target_settings
 from .config import WAJEPAAgentConfig
 from .features import camera_features
 from .normalization import ActionNormalizer
@@ -29,9 +32,10 @@ class WAJEPATargetBuilder(AbstractTargetBuilder):
         self._config = config
         self._normalizer = ActionNormalizer(config.action_mean, config.action_std, num_steps=config.num_action_steps)
         self._num_poses = config.num_action_steps
+        self._fingerprint = encode_fingerprint(target_settings(config))
 
     def get_unique_name(self) -> str:
-        return "wa_jepa_target"
+        return TARGET_BUILDER_NAME
 
     def compute_targets(self, scene: Scene) -> Dict[str, Tensor]:
         cfg = self._config
@@ -45,6 +49,7 @@ class WAJEPATargetBuilder(AbstractTargetBuilder):
         targets: Dict[str, Tensor] = {
             "trajectory": trajectory,
             "trajectory_normalized": self._normalizer.normalize(trajectory),
+            fingerprint_key(TARGET_BUILDER_NAME): self._fingerprint.clone(),
         }
         if cfg.future_objective != "none":
             nh = scene.scene_metadata.num_history_frames
