@@ -18,6 +18,7 @@ from navsim_wajepa.world.situations import (
     SITUATIONS,
     VISION_SITUATIONS,
     log_situations,
+    priority_order,
     situation_shares,
 )
 from navsim_wajepa.world.traffic import SIM_DT, STEPS_PER_FRAME, junction_events
@@ -127,6 +128,10 @@ def curve_holds(world, frame) -> bool:
 
 CHECKS = {"red_light": red_light_holds, "pedestrian": pedestrian_holds, "obstacle": obstacle_holds,
           "lead_vehicle": lead_vehicle_holds, "turn": turn_holds, "curve": curve_holds}
+
+
+def test_every_declared_situation_has_a_ground_truth_check():
+    assert sorted(CHECKS) == sorted(priority_order())
 
 
 @pytest.mark.parametrize("tag", sorted(CHECKS))

@@ -16,12 +16,16 @@ import numpy as np
 
 from ..eval import openloop
 from ..eval.stats import seed_statistics
-from ..world.situations import SITUATIONS, VISION_SITUATIONS
+from ..world.situations import situation_tags, vision_situations
 
 METRICS = ("ade", "fde", "collision_rate", "drivable_area_violation_rate")
 METRIC_LABELS = {"ade": "ADE [m]", "fde": "FDE [m]", "collision_rate": "collision rate",
                  "drivable_area_violation_rate": "drivable-area violations"}
-GROUPS = ("all", "vision") + SITUATIONS  # "vision": scenes tagged with any of VISION_SITUATIONS
+
+
+def group_names():
+    """``all``, ``vision`` (scenes tagged with any vision situation) and every situation tag."""
+    return ("all", "vision") + situation_tags()
 
 
 def per_scene_metrics(predictions: np.ndarray, ground_truth: np.ndarray, boxes, polygons) -> Dict[str, np.ndarray]:
@@ -40,8 +44,8 @@ def per_scene_metrics(predictions: np.ndarray, ground_truth: np.ndarray, boxes, 
 def group_masks(tags: Sequence[str]) -> Dict[str, np.ndarray]:
     """Boolean scene masks of every group (``all``, ``vision`` and each tag)."""
     tags = np.asarray(list(tags))
-    masks = {"all": np.ones(len(tags), bool), "vision": np.isin(tags, VISION_SITUATIONS)}
-    masks.update({tag: tags == tag for tag in SITUATIONS})
+    masks = {"all": np.ones(len(tags), bool), "vision": np.isin(tags, vision_situations())}
+    masks.update({tag: tags == tag for tag in situation_tags()})
     return masks
 
 

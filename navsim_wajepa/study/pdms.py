@@ -25,7 +25,7 @@ from ..eval.stats import seed_statistics
 from ..scoring.navsim_runner import NAVSIM_MAIN_MODULES, run_navsim_main, scoring_overrides
 from ..scoring.plan import find_seed_csv
 from ..scoring.submission import build_submission, write_submission
-from ..world import VISION_SITUATIONS
+from ..world.situations import vision_situations
 from .metrics import group_masks
 from .protocol import planner
 from .report import interval_cell
@@ -105,7 +105,7 @@ def _group_pdms(per_seed: Sequence[pd.Series], tokens: Sequence[str], masks) -> 
 
 
 def pdms_table(results: Dict[str, Any]) -> str:
-    groups = ("all", "vision", "free") + tuple(VISION_SITUATIONS)
+    groups = ("all", "vision", "free") + vision_situations()
     lines = ["| planner | scored scenes | " + " | ".join(groups) + " |", "|---" * (len(groups) + 2) + "|"]
     for key, result in results.items():
         scored = result["runs"][0]["groups"]["num_scored"]

@@ -12,8 +12,8 @@ from typing import Any, Dict, List, Mapping, Optional
 import numpy as np
 
 from ..fileio import atomic_write_text
-from ..world import SITUATIONS
-from .metrics import GROUPS, METRIC_LABELS
+from ..world.situations import situation_tags, vision_situations
+from .metrics import METRIC_LABELS, group_names
 
 
 def interval_cell(stats: Optional[Mapping[str, Any]], decimals: int = 2) -> str:
@@ -53,9 +53,9 @@ def results_table(results: Mapping[str, Any]) -> str:
     lines += ["", "Collision rate (share of scenes whose predicted ego box overlaps another object's):", ""]
     lines += _table(results, ("all", "vision", "free"), "collision_rate", 3)
     lines += ["", "ADE [m] per situation:", ""]
-    lines += _table(results, SITUATIONS, "ade", 2)
+    lines += _table(results, situation_tags(), "ade", 2)
     lines += ["", "Collision rate per situation:", ""]
-    lines += _table(results, SITUATIONS, "collision_rate", 3)
+    lines += _table(results, situation_tags(), "collision_rate", 3)
     lines += ["", "FDE [m] and drivable-area violations, all held-out scenes:", "",
               "| planner | FDE [m] | drivable-area violations |", "|---|---|---|"]
     for planner in results["planners"].values():
@@ -89,7 +89,7 @@ def write_plots(out_dir: Path, results: Mapping[str, Any], runner) -> Dict[str, 
     from ..eval import plots
 
     keys = list(results["planners"])
-    groups = [g for g in GROUPS if results["world"]["test_scenes_per_group"].get(g, 0) > 0]
+    groups = [g for g in group_names() if results["world"]["test_scenes_per_group"].get(g, 0) > 0]
     paths = {}
     for metric, name in (("ade", "situation_ade.png"), ("collision_rate", "situation_collisions.png")):
         summary = {results["planners"][k]["label"]: results["planners"][k]["summary"] for k in keys}
@@ -97,12 +97,10 @@ def write_plots(out_dir: Path, results: Mapping[str, Any], runner) -> Dict[str, 
     first = runner.settings.training_seeds[0]
     examples = {key: preds[first] for key, preds in runner.predictions.items() if first in preds}
     if "wajepa" in examples:
-        from ..world import VISION_SITUATIONS
-
         tags = np.asarray(runner.data.test_tags)
-        onset = np.nonzero(np.isin(tags, VISION_SITUATIONS) & ~runner.data.test_responding)[0]
+        onset = np.nonzero(np.isin(tags, vision_situations()) & ~runner.data.test_responding)[0]
         picks: List[int] = []
-        for tag in VISION_SITUATIONS:  # one scene per vision situation first, spread over the logs
+        for tag in vision_situations():  # one scene per vision situation first, spread over the logs
             picks += [int(i) for i in onset if tags[i] == tag][:1]
         picks = picks[:6]
         baselines = {label: examples[key][0][picks] for key, label in (("blind", "WA-JEPA blind"), ("ego_mlp", "ego-status MLP"),

@@ -37,6 +37,7 @@ from ..eval import openloop
 from ..eval.baselines import constant_velocity_trajectory, train_ego_mlp
 from ..fileio import atomic_write_text
 from ..train.pretrain import compose_config, run_pretrain
+from ..world.situations import vision_situations
 from .metrics import goal_checks, group_masks, group_values, over_training_seeds, per_scene_metrics
 from .protocol import Planner, StudySettings, planner
 
@@ -240,7 +241,7 @@ class StudyRunner:
     def _results(self, summary: Dict[str, Any]) -> Dict[str, Any]:
         s = self.settings
         counts = {group: int(mask.sum()) for group, mask in self.masks.items()}
-        onset = np.isin(self.data.test_tags, ["red_light", "obstacle", "pedestrian", "lead_vehicle", "curve"]) & ~self.data.test_responding
+        onset = np.isin(self.data.test_tags, vision_situations()) & ~self.data.test_responding
         return {
             "settings": s.to_dict(),
             "machine": {"platform": platform.platform(), "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),

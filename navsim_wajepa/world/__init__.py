@@ -45,7 +45,15 @@ from navsim_wajepa.world.locations import LOCATION_CRS, NUPLAN_MAP_LOCATIONS
 from navsim_wajepa.world.logs import load_world_geometry
 from navsim_wajepa.world.render import OPENSCENE_CAMERA_NAMES
 from navsim_wajepa.world.scenarios import SCENARIO_MIXES, ScenarioMix, scenario_mix
-from navsim_wajepa.world.situations import SITUATIONS, VISION_SITUATIONS
+from navsim_wajepa.world.situations import (
+    DECLARED,
+    SITUATIONS,
+    VISION_SITUATIONS,
+    Situation,
+    priority_order,
+    situation_tags,
+    vision_situations,
+)
 from navsim_wajepa.world.splits import WorldInfo
 from navsim_wajepa.world.write import make_world_cli, write_world
 
@@ -62,4 +70,9 @@ __all__ = [
     "scenario_mix",
     "SITUATIONS",
     "VISION_SITUATIONS",
+    "DECLARED",
+    "Situation",
+    "situation_tags",
+    "vision_situations",
+    "priority_order",
 ]

@@ -8,6 +8,11 @@ pedestrians step into the ego's lane seconds before it reaches their crosswalk, 
 yield. The ego is then driven again with them (``EgoSimulation.redrive``). A crossing whose
 pedestrians the ego would still touch is dropped (the yield rule keeps the ego behind its line
 while anyone is in, or about to enter, its lane, so this is a safety net).
+
+The third incident of the vision mix, the lead vehicle's hard braking, is not here: it is part of the
+lead's own drive, so it lives in ``traffic.py`` (``BrakeEvent``, ``_lead_braking_events``, drawn in
+``EgoSimulation`` from ``ScenarioMix.lead_braking_events``). The situation each incident produces is
+declared in ``situations.DECLARED`` (``cause``: the ``traffic.CAUSES`` name the driver model records).
 """
 
 from __future__ import annotations

@@ -1,7 +1,11 @@
 """Situation tags: what sets the ego's next 4 s in each scene of a synthetic log.
 
 A scene's current frame is frame ``f`` of its log; its horizon is the next 8 frames (4 s, the
-trajectory NAVSIM scores). Its tag is the first of these that holds over the horizon:
+trajectory NAVSIM scores). Every situation is declared once, in ``DECLARED`` below: its tag, whether
+it is a vision situation (its cue is in the cameras and not in the ego's status: velocity,
+acceleration, driving command, which names turns), its priority, the simulation cause that produces
+it and any further condition. A scene's tag is the situation of highest priority (lowest number)
+that holds over its horizon, ``free`` when none does:
 
 - ``pedestrian``: the ego brakes for, or waits at, a crosswalk where pedestrians are crossing;
 - ``red_light``: the ego brakes for, or waits at, a red light;
@@ -12,24 +16,25 @@ trajectory NAVSIM scores). Its tag is the first of these that holds over the hor
 - ``curve``: the road curves (the ego's heading turns by more than ``CURVE_DEG``) outside junctions;
 - ``free``: none of these: the ego follows its lane at its own speed.
 
-The first four come from the simulation itself: at every step the driver model records which
-constraint set the ego's acceleration (``traffic.CAUSES``), and a scene carries the tag when that
-constraint makes the ego brake (deceleration beyond ``BRAKING``) or hold still within the horizon.
-The last three come from the ego's path. ``VISION_SITUATIONS`` are the tags whose cue is in the
-cameras and not in the ego's status (velocity, acceleration, driving command), which names turns.
+A situation with a ``cause`` comes from the simulation itself: at every step the driver model records
+which constraint set the ego's acceleration (``traffic.CAUSES``, recorded in ``traffic.drive``), and
+the situation holds when that constraint makes the ego brake (deceleration beyond ``BRAKING``) or
+hold still within the horizon. The others (``turn``, ``curve``) come from the ego's path through their
+``condition``. Everything that reads the tags (the world's ``situations.json`` shares, the study's
+groups, its report and plots, the tests) reads them from ``situation_tags()``, ``vision_situations()``
+and ``priority_order()``, so a new situation is one entry of ``DECLARED`` (docs/world.md, "How to add
+a situation").
 """
 
 from __future__ import annotations
 
-from typing import Dict, List, Optional, Sequence
+from dataclasses import dataclass
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
 from navsim_wajepa.world.traffic import CAUSES, STEPS_PER_FRAME, EgoTrack, Track
 
-SITUATIONS = ("free", "red_light", "obstacle", "pedestrian", "lead_vehicle", "curve", "turn")
-VISION_SITUATIONS = ("red_light", "obstacle", "pedestrian", "lead_vehicle", "curve")
-PRIORITY = ("pedestrian", "red_light", "obstacle", "lead_vehicle", "turn", "curve")
 HORIZON_FRAMES = 8
 BRAKING = -0.3  # m/s^2: the ego counts as braking for a cause below this acceleration
 STANDING = 0.3  # m/s: ... or as held by it below this speed
@@ -78,21 +83,106 @@ def lead_braking(tracks: Sequence[Track], num_steps: int) -> np.ndarray:
     return out
 
 
+@dataclass(frozen=True)
+class Horizon:
+    """What a situation's condition may read: the scene's current ``frame``, the simulation ``steps`` of
+    its horizon, the ``window`` from half a second before the current frame to the horizon's end, and
+    per step whether a vehicle the ego follows brakes (``braking_ahead``; None without tracks)."""
+
+    net: object
+    ego: EgoTrack
+    frame: int
+    steps: np.ndarray
+    window: np.ndarray
+    braking_ahead: Optional[np.ndarray]
+
+
+@dataclass(frozen=True)
+class Situation:
+    """One situation, declared once. It holds over a horizon when its ``cause`` (a ``traffic.CAUSES``
+    name; None: no cause) makes the ego brake or stand (``held_by``) and its ``condition`` (None: none)
+    is true. ``priority``: lower wins when several hold; None only for the fallback ``free``."""
+
+    tag: str
+    vision: bool
+    priority: Optional[int]
+    cause: Optional[str] = None
+    condition: Optional[Callable[[Horizon], bool]] = None
+
+    def __post_init__(self) -> None:
+        if self.cause is not None and self.cause not in CAUSES:
+            raise ValueError(f"situation {self.tag!r}: cause {self.cause!r} is not one of traffic.CAUSES {list(CAUSES)}")
+        if self.priority is None and (self.cause is not None or self.condition is not None):
+            raise ValueError(f"situation {self.tag!r}: a situation with a cause or condition needs a priority")
+
+    def holds(self, horizon: Horizon) -> bool:
+        if self.cause is not None and not held_by(horizon.ego, horizon.steps, self.cause):
+            return False
+        return self.condition is None or bool(self.condition(horizon))
+
+
+def _lead_brakes(h: Horizon) -> bool:
+    return h.braking_ahead is not None and bool(h.braking_ahead[h.window].any())
+
+
+def _turns(h: Horizon) -> bool:
+    return turns_within(h.net, h.ego, h.steps)
+
+
+def _curves_outside_junctions(h: Horizon) -> bool:
+    return not turns_within(h.net, h.ego, h.steps) and heading_change_deg(h.ego, h.steps) > CURVE_DEG
+
+
+FREE = "free"
+# Every situation, in the order of the report's columns. The lead vehicle's hard braking is
+# traffic.py's (``_lead_braking_events``, part of the lead's own drive); the obstacle truck and the
+# crossing pedestrians are incidents.py's.
+DECLARED: Tuple[Situation, ...] = (
+    Situation(FREE, vision=False, priority=None),
+    Situation("red_light", vision=True, priority=2, cause="red_light"),
+    Situation("obstacle", vision=True, priority=3, cause="obstacle"),
+    Situation("pedestrian", vision=True, priority=1, cause="pedestrian"),
+    Situation("lead_vehicle", vision=True, priority=4, cause="lead_vehicle", condition=_lead_brakes),
+    Situation("curve", vision=True, priority=6, condition=_curves_outside_junctions),
+    Situation("turn", vision=False, priority=5, condition=_turns),
+)
+
+
+def situation_tags() -> Tuple[str, ...]:
+    """Every tag, ``free`` included, in declaration order."""
+    return tuple(s.tag for s in DECLARED)
+
+
+def vision_situations() -> Tuple[str, ...]:
+    """The tags whose cue is in the cameras and not in the ego's status."""
+    return tuple(s.tag for s in DECLARED if s.vision)
+
+
+def priority_order() -> Tuple[str, ...]:
+    """The tags that can hold, highest priority first (``free`` is what remains)."""
+    return tuple(s.tag for s in sorted((s for s in DECLARED if s.priority is not None), key=lambda s: s.priority))
+
+
+# Import-time snapshots for code that reads them as constants; code that must also see situations
+# declared at run time (a test's toy situation) calls the functions above.
+SITUATIONS = situation_tags()
+VISION_SITUATIONS = vision_situations()
+PRIORITY = priority_order()
+
+
 def scene_situation(net, ego: EgoTrack, frame: int, braking_ahead: Optional[np.ndarray] = None) -> Optional[Dict[str, object]]:
     """The situation of the scene whose current frame is ``frame`` (None when its horizon runs past the
-    log): ``tag`` (by ``PRIORITY``), every tag that holds (``tags``), and ``responding_now``, whether
+    log): ``tag`` (by priority), every tag that holds (``tags``), and ``responding_now``, whether
     the ego already brakes or stands at the current frame (then its own status shows the response)."""
     steps = horizon_steps(frame)
     if steps[-1] >= len(ego.s):
         return None
-    holds = {cause: held_by(ego, steps, cause) for cause in ("pedestrian", "red_light", "obstacle", "lead_vehicle")}
     window = np.arange(max(steps[0] - 1 - STEPS_PER_FRAME, 0), steps[-1] + 1)
-    holds["lead_vehicle"] = holds["lead_vehicle"] and braking_ahead is not None and bool(braking_ahead[window].any())
-    holds["turn"] = turns_within(net, ego, steps)
-    holds["curve"] = not holds["turn"] and heading_change_deg(ego, steps) > CURVE_DEG
-    tags = [name for name in PRIORITY if holds[name]]
+    horizon = Horizon(net, ego, frame, steps, window, braking_ahead)
+    by_tag = {s.tag: s for s in DECLARED}
+    tags = [tag for tag in priority_order() if by_tag[tag].holds(horizon)]
     c = frame * STEPS_PER_FRAME
-    return {"tag": tags[0] if tags else "free", "tags": tags or ["free"],
+    return {"tag": tags[0] if tags else FREE, "tags": tags or [FREE],
             "responding_now": bool(ego.a[c] < BRAKING or (ego.v[c] < STANDING and ego.a[c] <= 0.05))}
 
 
@@ -109,8 +199,9 @@ def log_situations(net, ego: EgoTrack, frame_tokens: Sequence[str], tracks: Sequ
 
 
 def situation_shares(entries: Sequence[Dict[str, object]]) -> Dict[str, float]:
-    """Share of scenes per tag, and of ``vision`` (any of ``VISION_SITUATIONS``)."""
+    """Share of scenes per tag, and of ``vision`` (any of ``vision_situations()``)."""
     n = max(len(entries), 1)
-    shares = {tag: sum(e["tag"] == tag for e in entries) / n for tag in SITUATIONS}
-    shares["vision"] = sum(e["tag"] in VISION_SITUATIONS for e in entries) / n
+    vision = vision_situations()
+    shares = {tag: sum(e["tag"] == tag for e in entries) / n for tag in situation_tags()}
+    shares["vision"] = sum(e["tag"] in vision for e in entries) / n
     return shares
