@@ -23,11 +23,12 @@ COMMANDS: Dict[str, Tuple[str, str]] = {
     "hugsim-stats": ("navsim_wajepa.closed_loop.hugsim_stats:hugsim_stats_cli", "HD-Score tables of HUGSIM closed-loop results"),
     "profile": ("navsim_wajepa.eval.profile:profile_cli", "FLOPs, memory, time and GPU-hour projections of an agent config"),
     "navsim-searchpath": ("navsim_wajepa.searchpath:searchpath_cli", "print the hydra.searchpath override for NAVSIM"),
+    "doctor": ("navsim_wajepa.doctor:doctor_cli", "which devkits, versions, data roots, maps, torch/CUDA and simplejpeg were found"),
 }
 
 
 def _usage() -> str:
-    lines = ["usage: wajepa COMMAND [ARGS...]", "", "commands:"]
+    lines = ["usage: wajepa [--version] COMMAND [ARGS...]", "", "commands:"]
     width = max(len(name) for name in COMMANDS)
     for name, (_, help_text) in COMMANDS.items():
         lines.append(f"  {name.ljust(width)}  {help_text}")
@@ -40,6 +41,11 @@ def main(argv: Optional[List[str]] = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help"):
         print(_usage())
+        return 0
+    if argv[0] in ("-V", "--version"):
+        from .doctor import version_line
+
+        print(version_line())
         return 0
     name, rest = argv[0], argv[1:]
     if name not in COMMANDS:

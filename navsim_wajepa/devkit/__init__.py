@@ -15,7 +15,10 @@ their module paths at NAVSIM commit 359c7f7 (v2) or branch ``v1.1`` / nuplan-dev
 Otherwise the same names come from ``devkit.standins`` (imported only then). ``HAVE_NAVSIM``
 says which set is in use and ``NAVSIM_VERSION`` which devkit ("1.1.0", "2.x", or None for the
 stand-ins). Setting ``NAVSIM_WAJEPA_FORCE_STANDINS=1`` selects the stand-ins even where the
-devkit is installed (used to test the agent both ways in one environment).
+devkit is installed (used to test the agent both ways in one environment). ``DEVKIT_STATUS`` says
+in one line which set was chosen and why (NAVSIM's version and path, or the reason for the
+stand-ins, with the ``ImportError`` of a half-installed devkit); it is logged at import (a warning
+for a half-installed devkit) and printed by ``wajepa --version`` and ``wajepa doctor``.
 
 Beside them live our equivalents of the two NAVSIM pieces the package needs without the devkit:
 ``devkit.scene_loading`` (reading OpenScene logs into scenes, as NAVSIM's ``SceneLoader``) and
@@ -25,6 +28,8 @@ whichever classes this module exports.
 
 from __future__ import annotations
 
+import importlib.util
+import logging
 import os
 from pathlib import Path
 from typing import Any, Dict, List, Optional
@@ -33,6 +38,9 @@ from .constants import CAMERA_FIELD_NAMES, MODEL_CAMERA_ORDER
 
 __all__ = [
     "HAVE_NAVSIM",
+    "DEVKIT_STATUS",
+    "DEVKIT_HALF_INSTALLED",
+    "package_path",
     "NAVSIM_VERSION",
     "agent_init_takes_trajectory_sampling",
     "NAVSIM_INTERVAL_LENGTH",
@@ -60,7 +68,10 @@ __all__ = [
 
 _FORCE_STANDINS = os.environ.get("NAVSIM_WAJEPA_FORCE_STANDINS", "0").lower() in ("1", "true", "yes")
 
+logger = logging.getLogger(__name__)
+
 HAVE_NAVSIM = False
+_IMPORT_ERROR: Optional[ImportError] = None
 if not _FORCE_STANDINS:
     try:
         from navsim.agents.abstract_agent import AbstractAgent
@@ -86,9 +97,10 @@ if not _FORCE_STANDINS:
         from nuplan.planning.simulation.trajectory.trajectory_sampling import TrajectorySampling
 
         HAVE_NAVSIM = True
-    except ImportError:
+    except ImportError as error:
         # Neither devkit is on PyPI (and PyPI's unrelated "navsim" package fails these imports).
         HAVE_NAVSIM = False
+        _IMPORT_ERROR = error
 
 if not HAVE_NAVSIM:
     from .standins import (  # noqa: F811
@@ -133,6 +145,36 @@ def agent_init_takes_trajectory_sampling() -> bool:
 
 
 NAVSIM_VERSION: Optional[str] = _navsim_version()
+
+
+def package_path(name: str) -> Optional[str]:
+    """Where ``name`` would be imported from (None when it is not installed); imports nothing."""
+    try:
+        spec = importlib.util.find_spec(name)
+    except (ImportError, ValueError):
+        return None
+    if spec is None:
+        return None
+    locations = list(spec.submodule_search_locations or [])
+    return locations[0] if locations else spec.origin
+
+
+def _devkit_status() -> str:
+    """One line: which devkit classes are in use, and why."""
+    if HAVE_NAVSIM:
+        return f"NAVSIM found: version {NAVSIM_VERSION} at {package_path('navsim')} (nuplan at {package_path('nuplan')})"
+    if _FORCE_STANDINS:
+        return "stand-ins: NAVSIM_WAJEPA_FORCE_STANDINS is set (the devkit, if installed, is not imported)"
+    if package_path("navsim") is None:
+        return f"stand-ins: the NAVSIM devkit is not installed ({_IMPORT_ERROR})"
+    return (f"stand-ins: the navsim package at {package_path('navsim')} failed to import "
+            f"({type(_IMPORT_ERROR).__name__}: {_IMPORT_ERROR}): a half-installed devkit (install nuplan-devkit and "
+            f"NAVSIM's requirements), or PyPI's unrelated 'navsim'")
+
+
+DEVKIT_STATUS: str = _devkit_status()
+DEVKIT_HALF_INSTALLED: bool = not HAVE_NAVSIM and not _FORCE_STANDINS and package_path("navsim") is not None
+logger.log(logging.WARNING if DEVKIT_HALF_INSTALLED else logging.INFO, "navsim_wajepa.devkit: %s", DEVKIT_STATUS)
 
 # NAVSIM's split loader, for scoring only; it has no stand-in (reading real splits needs NAVSIM's
 # metric-cache and map modules, which its import pulls in).
