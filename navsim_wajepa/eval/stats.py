@@ -78,7 +78,7 @@ def seed_statistics(values: Sequence[float]) -> SeedStats:
 
 
 # --------------------------------------------------------------------------------------
-# Reading one NAVSIM CSV
+# The seed-variability table (NAVSIM CSVs are read by scoring/score_csv.py)
 
 
 _MD_ROWS = (
