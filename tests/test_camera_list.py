@@ -19,6 +19,7 @@ from navsim_wajepa.model.checkpoint import CheckpointError
 from navsim_wajepa.model.wajepa import WAJEPA
 from navsim_wajepa.train.callbacks import CameraListCallback
 from navsim_wajepa.train.pretrain import Stage1Module, stage1_model_config
+from navsim_wajepa.vehicle import MODEL_CAMERA_ORDER
 
 SAMPLING = TrajectorySampling(time_horizon=4, interval_length=0.5)
 FOUR = ("cam_l0", "cam_f0", "cam_r0", "cam_b0")
@@ -119,4 +120,4 @@ def test_stage1_refuses_model_num_cameras_and_says_to_set_data_cameras():
         stage1_model_config({"num_cameras": 3}, {"cameras": None, "history_frames": 4, "future_frames": 8,
                                                  "image_size": [32, 64]})
     config = stage1_model_config({}, {"cameras": None, "history_frames": 4, "future_frames": 8, "image_size": [32, 64]})
-    assert config.num_cameras == 4  # data.cameras: null is the default list
+    assert config.num_cameras == len(MODEL_CAMERA_ORDER)  # data.cameras: null is the default list
