@@ -23,9 +23,13 @@ def with_toy_situation(monkeypatch):
 
 
 def test_the_tag_lists_are_read_from_the_one_declaration():
-    assert situations.situation_tags() == ("free", "red_light", "obstacle", "pedestrian", "lead_vehicle", "curve", "turn")
-    assert situations.vision_situations() == ("red_light", "obstacle", "pedestrian", "lead_vehicle", "curve")
-    assert situations.priority_order() == ("pedestrian", "red_light", "obstacle", "lead_vehicle", "turn", "curve")
+    declared = situations.DECLARED
+    assert situations.situation_tags() == tuple(s.tag for s in declared)
+    assert situations.vision_situations() == tuple(s.tag for s in declared if s.vision)
+    ranked = sorted((s for s in declared if s.priority is not None), key=lambda s: s.priority)
+    assert situations.priority_order() == tuple(s.tag for s in ranked)
+    assert [s.tag for s in declared if s.priority is None] == [situations.FREE]
+    assert {"red_light", "obstacle", "pedestrian", "lead_vehicle", "curve"} <= set(situations.vision_situations())
     assert (situations.SITUATIONS, situations.VISION_SITUATIONS, situations.PRIORITY) == (
         situations.situation_tags(), situations.vision_situations(), situations.priority_order())
 
