@@ -130,3 +130,21 @@ def test_navsims_own_cache_files_carry_the_fingerprint(logs, tmp_path):
     loaded = dataset.load_feature_target_from_pickle(tmp_path / f"{builder.get_unique_name()}.gz")
     FingerprintCheck(cache_fingerprint.feature_settings(config), config).check(
         {k: v.unsqueeze(0) for k, v in loaded.items()}, "NAVSIM cache file")
+
+
+def test_navsims_cache_only_training_refuses_a_stale_cache(logs, tmp_path):
+    """With the real devkit: run_training's use_cache_without_dataset path (NAVSIM's CacheOnlyDataset and
+    AgentLightningModule, the agent's callbacks in the Trainer) on a cache built for four cameras."""
+    navsim_dataset = pytest.importorskip("navsim.planning.training.dataset", reason="the NAVSIM devkit is not installed")
+    lightning_module = pytest.importorskip("navsim.planning.training.agent_lightning_module")
+    import pytorch_lightning as pl
+
+    _cached_dataset(logs, WAJEPAAgent(SAMPLING, tiny_test_config()), tmp_path / "cache")  # NAVSIM's cache layout
+    agent = WAJEPAAgent(SAMPLING, tiny_test_config(cameras=("cam_l0", "cam_f0", "cam_r0")))
+    dataset = navsim_dataset.CacheOnlyDataset(str(tmp_path / "cache"), agent.get_feature_builders(),
+                                              agent.get_target_builders())
+    trainer = pl.Trainer(max_steps=1, accelerator="cpu", logger=False, enable_checkpointing=False,
+                         enable_progress_bar=False, callbacks=agent.get_training_callbacks())
+    loader = torch.utils.data.DataLoader(dataset, batch_size=1)
+    with pytest.raises(CacheFingerprintError, match="cameras: cache .*'cam_b0'"):
+        trainer.fit(lightning_module.AgentLightningModule(agent), loader)
