@@ -24,7 +24,7 @@ import torch
 from torch import Tensor, nn
 
 from ..eval.stats import seed_statistics
-from ..world import SITUATIONS
+from ..world.situations import situation_tags
 
 PROBE_SOURCES = ("stage1", "random_init", "blind")
 
@@ -53,11 +53,11 @@ def frozen_features(model, cameras: Tensor, batch_size: int = 64) -> Tensor:
 
 
 def tag_labels(tags: Sequence[str]) -> Tensor:
-    """Situation tags -> class indices of ``SITUATIONS``."""
-    index = {tag: i for i, tag in enumerate(SITUATIONS)}
+    """Situation tags -> class indices of the declared situations (``world.situations.situation_tags``)."""
+    index = {tag: i for i, tag in enumerate(situation_tags())}
     unknown = sorted(set(tags) - set(index))
     if unknown:
-        raise ValueError(f"situation tags {unknown} are not among {SITUATIONS}")
+        raise ValueError(f"situation tags {unknown} are not among {situation_tags()}")
     return torch.tensor([index[t] for t in tags], dtype=torch.long)
 
 
@@ -67,8 +67,9 @@ def train_probe(features: Tensor, labels: Tensor, steps: int = 400, lr: float = 
     probe cannot win by predicting the common tag."""
     torch.manual_seed(seed)
     g = torch.Generator().manual_seed(seed)
-    probe = AttentiveProbe(features.shape[-1], len(SITUATIONS))
-    counts = torch.bincount(labels, minlength=len(SITUATIONS)).float()
+    classes = len(situation_tags())
+    probe = AttentiveProbe(features.shape[-1], classes)
+    counts = torch.bincount(labels, minlength=classes).float()
     weight = torch.where(counts > 0, counts.sum() / counts.clamp(min=1) / (counts > 0).sum(), torch.zeros_like(counts))
     loss_fn = nn.CrossEntropyLoss(weight=weight)
     opt = torch.optim.AdamW(probe.parameters(), lr=lr, weight_decay=0.01)
@@ -89,7 +90,7 @@ def probe_scores(probe: AttentiveProbe, features: Tensor, labels: Tensor) -> Dic
     """Balanced accuracy (mean recall over the tags present), accuracy, and the recall of each tag."""
     predicted = probe(features).argmax(-1)
     recalls: Dict[str, Optional[float]] = {}
-    for i, tag in enumerate(SITUATIONS):
+    for i, tag in enumerate(situation_tags()):
         mask = labels == i
         recalls[f"recall_{tag}"] = float((predicted[mask] == i).float().mean()) if mask.any() else None
     present = [v for v in recalls.values() if v is not None]

@@ -44,7 +44,7 @@ from ..eval import openloop
 from ..eval.baselines import constant_velocity_trajectory, train_ego_mlp
 from ..fileio import atomic_write_text
 from ..train.pretrain import Stage1Module, compose_config, run_pretrain
-from ..world import SITUATIONS, VISION_SITUATIONS
+from ..world.situations import situation_tags, vision_situations
 from .cells import CellStore, StudyStateError, settings_fingerprint
 from .curves import CurveRecorder, curve_summary
 from .metrics import goal_checks, group_masks, group_values, over_training_seeds, per_scene_metrics
@@ -112,7 +112,7 @@ class StudyData:
         boxes, polygons = openloop.scene_geometry(scenes, root, TEST_SPLIT)
         gt = np.stack([np.asarray(s.get_future_trajectory(8).poses, dtype=np.float64) for s in scenes])
         train_tokens = [token for _, token, _ in entries[TRAIN_SPLIT]]
-        shares = {tag: float(np.mean([tags[TRAIN_SPLIT][t]["tag"] == tag for t in train_tokens])) for tag in SITUATIONS}
+        shares = {tag: float(np.mean([tags[TRAIN_SPLIT][t]["tag"] == tag for t in train_tokens])) for tag in situation_tags()}
         return StudyData(sets[TRAIN_SPLIT], sets[TEST_SPLIT], [tags[TRAIN_SPLIT][t]["tag"] for t in train_tokens], tokens, [tags[TEST_SPLIT][t]["tag"] for t in tokens],
                          np.array([tags[TEST_SPLIT][t]["responding_now"] for t in tokens]), gt, boxes, polygons, shares)
 
@@ -368,7 +368,7 @@ class StudyRunner:
     def _results(self, summary: Dict[str, Any], cells: Sequence[Cell]) -> Dict[str, Any]:
         s = self.settings
         counts = {group: int(mask.sum()) for group, mask in self.masks.items()}
-        onset = np.isin(self.data.test_tags, VISION_SITUATIONS) & ~self.data.test_responding
+        onset = np.isin(self.data.test_tags, vision_situations()) & ~self.data.test_responding
         curves = {key: curve_summary(runs, s.mlp_batch_size if planner(key).kind == "mlp" else s.batch_size)
                   for key, runs in self.curves.items()}
         return {
