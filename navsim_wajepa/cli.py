@@ -2,7 +2,9 @@
 
 Each sub-command lives next to the code it drives and is imported only when it runs, so
 ``wajepa --help`` stays fast and a missing optional dependency only affects its own command.
-Every target is a function ``f(argv: list[str]) -> int`` that parses its own arguments.
+Every target is a function ``f(argv: list[str]) -> int`` that parses its own arguments; a
+``fileio.UsageError`` it raises (a bad argument, input or output path) is printed as
+``wajepa COMMAND: error: ...`` with exit code 2, without a traceback.
 """
 
 from __future__ import annotations
@@ -47,7 +49,13 @@ def main(argv: Optional[List[str]] = None) -> int:
         return 2
     module_name, func_name = COMMANDS[name][0].split(":")
     func = getattr(importlib.import_module(module_name), func_name)
-    return int(func(rest) or 0)
+    from .fileio import UsageError
+
+    try:
+        return int(func(rest) or 0)
+    except UsageError as error:  # a bad argument or path, named by the message: no traceback
+        print(f"wajepa {name}: error: {error}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -34,7 +34,7 @@ import torch
 
 from .agent.config import DEFAULT_SEEDS
 from .eval.stats import SeedStats, format_table, seed_statistics
-from .fileio import atomic_write_text
+from .fileio import atomic_write_text, check_output_dir
 from .model.temporal import target_referenced_pca, temporal_metrics
 from .study import report as study_report
 from .study.protocol import StudySettings
@@ -167,6 +167,7 @@ def demo_cli(argv: Optional[List[str]] = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
+    check_output_dir(args.out)
     torch.set_num_threads(max(1, min(os.cpu_count() or 1, 4)))
     settings = DemoSettings.quick() if args.quick else DemoSettings()
     results = run_demo(args.out, settings, seed=args.seed, progress=not args.no_progress)

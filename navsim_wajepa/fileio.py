@@ -11,7 +11,7 @@ import os
 import pickle
 import tempfile
 from pathlib import Path
-from typing import Callable, Iterator, Union
+from typing import Callable, Iterator, Sequence, Union
 
 import numpy as np
 
@@ -66,6 +66,115 @@ def atomic_write_bytes(path: PathLike, data: bytes) -> None:
 def atomic_write_text(path: PathLike, text: str) -> None:
     with atomic_path(path) as tmp:
         tmp.write_text(text)
+
+
+# --------------------------------------------------------------------------------------------
+# Output paths: never an input, never a file of another kind unless forced
+# --------------------------------------------------------------------------------------------
+
+
+class UsageError(ValueError):
+    """A bad argument, input or output path, with a message that names it: ``wajepa`` prints the
+    message alone (no traceback) and exits with code 2."""
+
+
+class OutputPathError(UsageError):
+    """An output path that would replace one of the command's inputs, a directory, or a file of
+    another kind (``check_output_file``, ``check_output_dir``)."""
+
+
+def file_kind(path: PathLike) -> str:
+    """What an existing file holds, from its first bytes: ``empty``, ``pickle``, ``zip`` (a torch
+    checkpoint), ``gzip``, ``JPEG``, ``PNG``, ``score CSV`` (a header with ``token`` and
+    ``valid``), ``JSON``, ``text`` or ``binary``. Enough to tell our outputs from the inputs a
+    command could be pointed at by mistake."""
+    with open(path, "rb") as handle:
+        head = handle.read(4096)
+    if not head:
+        return "empty"
+    for magic, kind in ((b"\x80", "pickle"), (b"PK\x03\x04", "zip"), (b"\x1f\x8b", "gzip"),
+                        (b"\xff\xd8\xff", "JPEG"), (b"\x89PNG", "PNG")):
+        if head.startswith(magic):
+            return kind
+    if b"\x00" in head:
+        return "binary"
+    try:
+        text = head.decode("utf-8")
+    except UnicodeDecodeError:
+        # a multi-byte character cut at 4096 bytes is still text
+        text = head[:-4].decode("utf-8", errors="strict") if len(head) == 4096 else None
+        if text is None:
+            return "binary"
+    first_line = text.lstrip("\ufeff").split("\n", 1)[0]
+    header = {cell.strip().strip('"') for cell in first_line.split(",")}
+    if {"token", "valid"} <= header:
+        return "score CSV"
+    if text.lstrip("\ufeff \t\r\n")[:1] in ("{", "["):
+        return "JSON"
+    return "text"
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:  # one of them does not exist (yet)
+        return False
+
+
+def check_output_file(out: PathLike, inputs: Sequence[PathLike] = (), kinds: Sequence[str] = ("text",),
+                      force: bool = False, option: str = "--out") -> Path:
+    """Refuse (``OutputPathError`` naming ``option`` and the path) an output file that is a
+    directory, is one of ``inputs`` (the same file by ``os.path.samefile``: a hard link or
+    another name counts; an input directory counts for every file under it), is an existing file
+    whose ``file_kind`` is not one of ``kinds`` (unless ``force``), or lies in a folder that
+    cannot be written. Call it before any work, so that a refused run has changed nothing."""
+    out = Path(out)
+    if out.is_dir():
+        raise OutputPathError(f"{option} {out}: is a directory; expected the path of a file to write")
+    for given in inputs:
+        given = Path(given)
+        if _same_file(out, given) or (given.is_dir() and out.exists() and _is_under(out, given)):
+            raise OutputPathError(f"{option} {out} is one of this command's inputs ({given}); writing it would "
+                                  "replace that input. Choose another output path")
+    if out.exists() and not force:
+        kind = file_kind(out)
+        if kind != "empty" and kind not in kinds:
+            raise OutputPathError(f"{option} {out} already holds a {kind} file, and this command writes "
+                                  f"{' or '.join(kinds)}; choose another path, or pass --force to replace it")
+    _check_writable(out.parent if str(out.parent) else Path("."), option, out)
+    return out
+
+
+def check_output_dir(out: PathLike, inputs: Sequence[PathLike] = (), option: str = "--out") -> Path:
+    """Refuse (``OutputPathError``) an output folder that is an existing file, is one of ``inputs``
+    (by ``os.path.samefile``) or cannot be created or written."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise OutputPathError(f"{option} {out}: is a file ({file_kind(out)}), not a folder; "
+                              "give the folder to write into")
+    for given in inputs:
+        if _same_file(out, Path(given)):
+            raise OutputPathError(f"{option} {out} is one of this command's inputs ({given}); choose another folder")
+    existing = out
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if existing.exists() and not existing.is_dir():
+        raise OutputPathError(f"{option} {out}: {existing} is a file, so the folder cannot be created")
+    _check_writable(existing, option, out)
+    return out
+
+
+def _is_under(path: Path, folder: Path) -> bool:
+    try:
+        path.resolve().relative_to(folder.resolve())
+    except ValueError:
+        return False
+    return True
+
+
+def _check_writable(folder: Path, option: str, out: Path) -> None:
+    if folder.is_dir() and not os.access(folder, os.W_OK | os.X_OK):
+        raise OutputPathError(f"{option} {out}: the folder {folder} is not writable")
 
 
 # --------------------------------------------------------------------------------------------

@@ -396,7 +396,7 @@ def test_cli_writes_the_table_to_out_and_reports_errors_with_exit_code_2(tmp_pat
     assert "mixed protocols" in capsys.readouterr().err
     assert stats_cli(paths) == 0
     assert "| Mean | 90.1000 |" in capsys.readouterr().out
-    off = [str(write_one_stage_csv(tmp_path / f"off{k}.csv", 0.8)) for k in range(2)]
+    off = [str(write_one_stage_csv(tmp_path / f"off{k}.csv", 0.8, seed=10 + k)) for k in range(2)]
     assert stats_cli([*paths, "--no-human-filter", *off, "--format", "csv"]) == 0
     header = capsys.readouterr().out.splitlines()[0].split(",")
     assert header[:2] == ["statistic", "EPDMS"] and "EPDMS (filter off)" in header and "EC (filter off)" in header

@@ -32,6 +32,7 @@ from ..model.checkpoint import CheckpointError, load_lightning_state, load_state
 from ..model.image_encoders import transformers_version
 from ..model.wajepa import WAJEPA
 from ..train.callbacks import SOFTWARE_KEY, EMATargetCallback, LossTermsCallback
+from ..train.divergence import check_finite_loss
 from ..train.optim import build_optimizer
 from .config import WAJEPAAgentConfig
 from .features import WAJEPAFeatureBuilder
@@ -158,6 +159,8 @@ class WAJEPAAgent(AbstractAgent):
             self._real(features["history_actions"]), self._real(features["ego_state"]),
         )
         self.last_logs = logs
+        if self.training:  # NAVSIM's loop would log NaN and checkpoint NaN weights: stop the run instead
+            check_finite_loss(loss, "Stage-2 training step (WAJEPAAgent.compute_loss)", logs)
         return loss
 
     def get_optimizers(self) -> Dict[str, Any]:

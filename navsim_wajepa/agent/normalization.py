@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ..fileio import atomic_write_text
+from ..fileio import atomic_write_text, check_output_file
 
 ArrayLike = Union[Sequence[float], Sequence[Sequence[float]], np.ndarray, Tensor]
 MIN_STD = 1e-3
@@ -151,11 +151,15 @@ def action_stats_cli(argv: Optional[List[str]] = None) -> int:
     parser.add_argument("--target-name", default="wa_jepa_target", help="target builder unique name in the cache")
     parser.add_argument("--key", default="trajectory", help="cache key of the metric trajectory")
     parser.add_argument("--out", type=Path, help="write the statistics as JSON here (atomically)")
+    parser.add_argument("--force", action="store_true", help="let --out replace an existing file that is not JSON")
     args = parser.parse_args(argv)
     for flag, value in (("--num-poses", args.num_poses), ("--num-history", args.num_history),
                         ("--frame-interval", args.frame_interval)):
         if value < 1:
             parser.error(f"{flag} must be a positive integer, got {value}")
+    if args.out is not None:
+        source = args.logs if args.logs is not None else args.cache
+        check_output_file(args.out, [source], kinds=("JSON",), force=args.force)
     try:
         if args.logs is not None:
             trajs, names = _trajectories_from_logs(args.logs, args.num_poses, args.num_history, args.frame_interval)

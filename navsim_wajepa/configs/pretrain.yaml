@@ -16,6 +16,7 @@ data:
   batch_size: 4                  # per GPU
   num_workers: 8
   max_logs: null
+  max_skipped_fraction: 0.05     # more skipped clip windows (missing images, frame gaps) than this is an error
 
 model:
   encoder_arch: vit_large

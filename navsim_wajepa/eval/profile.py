@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import sys
 import time
@@ -368,7 +369,35 @@ def parse_overrides(items: Sequence[str]) -> Dict[str, Any]:
     for key in ("image_size", "cameras", "eval_seeds"):
         if key in out and isinstance(out[key], list):
             out[key] = tuple(out[key])
+    _check_override_types(out)
     return out
+
+
+def _check_override_types(overrides: Dict[str, Any]) -> None:
+    """A field whose default is a number or a bool must get one (``predictor_width=abc`` failed deep in
+    the model with a message that named no field); unknown fields are named too."""
+    from dataclasses import MISSING, fields
+
+    from ..agent.config import WAJEPAAgentConfig
+
+    defaults = {f.name: f.default for f in fields(WAJEPAAgentConfig)}
+    for key, value in overrides.items():
+        if key not in defaults:
+            raise ValueError(f"agent override {key}={value!r}: no such WAJEPAAgentConfig field")
+        default = defaults[key]
+        if default is MISSING or default is None or value is None:
+            continue
+        if isinstance(default, bool):
+            ok = isinstance(value, bool)
+        elif isinstance(default, int):
+            ok = isinstance(value, int) and not isinstance(value, bool)
+        elif isinstance(default, float):
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        else:
+            continue
+        if not ok:
+            raise ValueError(f"agent override {key}={value!r}: expected {type(default).__name__} "
+                             f"(the default is {default!r})")
 
 
 def _human(value: float, unit: str) -> str:
@@ -411,6 +440,19 @@ def format_report(result: Dict[str, Any], projected: Dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _check_projection_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """The projection options, checked before anything is measured (a zero MFU divided by zero after
+    minutes of measuring; a negative one gave negative GPU-hours)."""
+    if not 0 < args.mfu <= 1:
+        parser.error(f"--mfu must be in (0, 1] (a fraction of the peak), got {args.mfu}")
+    for flag, value in (("--peak-tflops", args.peak_tflops), ("--projection-peak-tflops", args.projection_peak_tflops),
+                        ("--memory-gb", args.memory_gb)):
+        if value is not None and not (math.isfinite(value) and value > 0):
+            parser.error(f"{flag} must be a positive number, got {value}")
+    if args.stage1_clips < 1:
+        parser.error(f"--stage1-clips must be positive, got {args.stage1_clips}")
+
+
 def profile_cli(argv: Optional[List[str]] = None) -> int:
     parser = argparse.ArgumentParser(prog="wajepa profile", description=__doc__.split("\n\n")[0])
     parser.add_argument("overrides", nargs="*", help="WAJEPAAgentConfig fields as key=value (default: the paper's config)")
@@ -436,6 +478,11 @@ def profile_cli(argv: Optional[List[str]] = None) -> int:
     args = parser.parse_args(argv)
     if args.batch < 1 or args.seeds < 1:
         parser.error("--batch and --seeds must be positive")
+    _check_projection_args(parser, args)
+    if args.json is not None:
+        from ..fileio import check_output_file
+
+        check_output_file(args.json, kinds=("JSON",), option="--json")
     try:
         overrides = {**(tiny_overrides() if args.tiny else {}), **parse_overrides(args.overrides)}
         if torch.device(args.device).type == "cpu":

@@ -219,11 +219,28 @@ def load_lightning_state(path: str, prefix: str, keep_unprefixed: bool = False) 
     return ckpt, stripped
 
 
+def check_finite_state(state: Mapping[str, object], source: str = "checkpoint") -> None:
+    """Raise CheckpointError naming every floating-point tensor of ``state`` that holds a NaN or an
+    infinity (the weights of a diverged run: a model built from them only ever predicts NaN)."""
+    bad = []
+    for name, value in state.items():
+        if isinstance(value, torch.Tensor) and value.is_floating_point() and value.numel():
+            finite = torch.isfinite(value)
+            if not bool(finite.all()):
+                bad.append(f"{name} ({int((~finite).sum())} of {value.numel()} values)")
+    if bad:
+        shown = ", ".join(bad[:10]) + (f", and {len(bad) - 10} more" if len(bad) > 10 else "")
+        raise CheckpointError(f"{source} holds non-finite weights (NaN or inf) in {len(bad)} tensor(s): {shown}; "
+                              "the run that wrote it diverged. Use an earlier checkpoint")
+
+
 def load_state_strictly(module: nn.Module, state: Mapping[str, torch.Tensor], source: str,
                         allow_missing: Sequence[str] = ()) -> None:
     """Load ``state`` into ``module``; any missing (beyond the ``allow_missing`` prefixes), unexpected or
-    mis-shaped key is an error that lists them all (``check_state_dict``)."""
+    mis-shaped key is an error that lists them all (``check_state_dict``), and so is a non-finite
+    tensor (``check_finite_state``)."""
     check_state_dict(state, module, source, allow_missing=allow_missing)
+    check_finite_state(state, source)
     module.load_state_dict(state, strict=False)
 
 

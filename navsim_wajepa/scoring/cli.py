@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
+from ..fileio import check_output_dir
 from .errors import DevkitMissingError, ScoringError, require_devkit
 from .identity import check_identity, check_scored_tokens, run_identity, split_token_count
 from .navsim_runner import (
@@ -144,9 +145,15 @@ def parse_score_args(argv: Sequence[str]) -> Tuple[argparse.Namespace, List[str]
     return args, rest
 
 
+# overrides that name a file ``wajepa score`` reads: --out must not be one of them
+CHECKPOINT_KEYS = ("agent.checkpoint_path", "agent.config.stage1_checkpoint", "metric_cache_path")
+
+
 def score_cli(argv: Sequence[str]) -> int:
     """``wajepa score --out DIR [options] <NAVSIM overrides>``; see docs/scoring.md."""
     args, overrides = parse_score_args(argv)
+    checkpoints = [a.split("=", 1)[1] for a in overrides if a.split("=", 1)[0].lstrip("+") in CHECKPOINT_KEYS]
+    check_output_dir(args.out, inputs=checkpoints)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         require_devkit()

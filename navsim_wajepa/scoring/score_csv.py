@@ -51,7 +51,8 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 import pandas as pd
 
 from ..eval.stats import SeedStats, format_table, seed_statistics
-from ..fileio import atomic_write_text
+from ..fileio import atomic_write_text, check_output_file
+from .score_rows import ScoreRowsError, check_distinct_files, check_scenario_rows
 
 # NAVSIM column -> the paper's abbreviation.
 SUB_METRIC_NAMES: Dict[str, str] = {
@@ -240,6 +241,10 @@ def read_score_csv(path: str) -> ScoreFile:
     scenario_rows = frame[~tokens.isin(ALL_SUMMARY_TOKENS)]
     if len(scenario_rows) == 0:
         raise ScoreCSVError(f"{path}: summary row present but no per-scenario rows")
+    try:
+        check_scenario_rows(path, scenario_rows, columns)
+    except ScoreRowsError as error:
+        raise ScoreCSVError(str(error)) from None
     return ScoreFile(
         path=path,
         protocol=protocol,
@@ -444,6 +449,10 @@ def summarize_score_csvs(
     _check_filter_group(off_files, expected=False)
     _check_distinct_seeds(main_files)
     _check_distinct_seeds(off_files)
+    try:
+        check_distinct_files({"main group": paths, "--no-human-filter": no_human_filter_paths})
+    except ScoreRowsError as error:
+        raise ScoreCSVError(str(error)) from None
 
     variant = next((f.epdms_variant for f in every_file if f.epdms_variant), None)
     score_name = "PDMS" if protocol == V1_PDMS else (variant or "EPDMS")
@@ -490,12 +499,20 @@ def _parser() -> argparse.ArgumentParser:
         "--scale", type=float, default=100.0, help="multiply CSV values by this (default 100: percent, as the paper)"
     )
     parser.add_argument("--decimals", type=int, default=4, help="decimals in md/csv output (default 4)")
+    parser.add_argument("--force", action="store_true",
+                        help="let --out replace an existing file that is not a text or JSON table (never an input)")
     return parser
 
 
 def stats_cli(argv: List[str]) -> int:
     """``wajepa stats CSV... [--format md|csv|json] [--no-human-filter CSV...] [--out FILE]``."""
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    args = parser.parse_args(argv)
+    if args.decimals < 0:
+        parser.error(f"--decimals must be >= 0, got {args.decimals}")
+    if args.out:
+        inputs = [*args.csvs, *args.no_human_filter]
+        check_output_file(args.out, inputs + [sidecar_path(p) for p in inputs], kinds=("text", "JSON"), force=args.force)
     try:
         summary = summarize_score_csvs(args.csvs, args.no_human_filter, scale=args.scale)
     except ScoreCSVError as error:

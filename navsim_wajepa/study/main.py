@@ -11,6 +11,7 @@ from typing import Any, Dict, List, Optional, Sequence
 
 import torch
 
+from ..fileio import check_output_dir
 from .protocol import PLANNER_KEYS, StudySettings, planner
 from .run import StudyRunner
 
@@ -44,6 +45,7 @@ def study_cli(argv: Optional[List[str]] = None) -> int:
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: the CPU count, at most 4)")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
+    check_output_dir(args.out)
     torch.set_num_threads(args.threads or max(1, min(os.cpu_count() or 1, 4)))
     settings = StudySettings.quick() if args.quick else StudySettings.full()
     keys = tuple(k for k in args.planners.split(",") if k)

@@ -35,7 +35,7 @@ from ..devkit.scene_loading import OpenSceneLogs
 from ..devkit.training import SceneFeatureDataset, scene_entries, train_agent
 from ..eval import openloop
 from ..eval.baselines import constant_velocity_trajectory, train_ego_mlp
-from ..fileio import atomic_write_text
+from ..fileio import OutputPathError, atomic_write_text
 from ..train.pretrain import compose_config, run_pretrain
 from .metrics import goal_checks, group_masks, group_values, over_training_seeds, per_scene_metrics
 from .protocol import Planner, StudySettings, planner
@@ -56,13 +56,30 @@ def write_study_world(root: Path, settings: StudySettings, progress: bool = True
               "seed": settings.world_seed, "render_size": list(settings.render_size), "scenarios": "vision"}
     if stamp.is_file() and json.loads(stamp.read_text()) == wanted:
         return wanted
+    # make-world's rule: replace only what this writer wrote. The stamp, written before the first split
+    # (so an interrupted write is still ours), marks the folder as the study's; without it, data found
+    # there is someone else's and is refused, never deleted.
+    if not stamp.is_file():
+        _refuse_foreign_world(root, stamp.name)
+        atomic_write_text(stamp, json.dumps({**wanted, "complete": False}, indent=1) + "\n")
     for split, logs, seed in ((TRAIN_SPLIT, settings.train_logs, settings.world_seed),
                               (TEST_SPLIT, settings.test_logs, settings.world_seed + 1)):
         write_world(root, split=split, num_logs=logs, num_frames=settings.frames, seed=seed,
                     image_size=settings.render_size, maps=None, write_lidar=False, progress=progress, scenarios="vision",
-                    overwrite=True)  # the study owns its world folder; the stamp said it is another world
+                    overwrite=True)  # ours: the stamp says the study wrote this folder
     atomic_write_text(stamp, json.dumps(wanted, indent=1) + "\n")
     return wanted
+
+
+def _refuse_foreign_world(root: Path, stamp_name: str) -> None:
+    """``OutputPathError`` if ``root`` (without the study's stamp) holds data that writing the study's
+    splits would replace, such as the user's own maps."""
+    from ..world.write import conflicting_paths
+
+    found = sorted({rel for split in (TRAIN_SPLIT, TEST_SPLIT) for rel in conflicting_paths(root, split)})
+    if found:
+        raise OutputPathError(f"{root} already holds {', '.join(found)}, which this command did not write (the folder "
+                              f"has no {stamp_name}); choose another --out, or move that data away")
 
 
 @dataclass

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
+import sys
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional, Tuple
 
@@ -26,11 +28,14 @@ from torch.utils.data import DataLoader, Sampler, Subset
 
 from ..data.clips import ClipDataset, ClipIndex
 from ..devkit.scene_loading import list_log_files
+from ..fileio import check_output_dir
 from ..model.checkpoint import load_lightning_state, load_state_strictly
 from ..model.masking import MaskingConfig
 from ..model.wajepa import WAJEPA, WAJEPAConfig
 from .callbacks import EMATargetCallback
+from .divergence import NonFiniteLossError, check_finite_loss
 from .optim import build_optimizer
+from .pretrain_checks import check_output_dir_unused, check_resume_checkpoint, validate_pretrain_config
 
 logger = logging.getLogger(__name__)
 
@@ -75,6 +80,7 @@ class Stage1Module(pl.LightningModule):
     def training_step(self, batch: Dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
         history, future = self._split(batch)
         loss, logs = self.model.stage1_loss(history, future, generator=self._generator())
+        check_finite_loss(loss, f"Stage-1 training step {self.global_step}", logs)
         self.log("train/loss", loss, on_step=True, on_epoch=True, prog_bar=True, sync_dist=True)
         for name, value in logs.items():
             self.log(f"train/{name}", value, on_step=True, on_epoch=False)
@@ -161,18 +167,44 @@ class ClipDataModule(pl.LightningDataModule):
 
     def __init__(self, root: str, split: str, cameras: List[str], history_frames: int, future_frames: int,
                  image_size: List[int], frame_interval: int = 1, val_fraction: float = 0.02,
-                 batch_size: int = 4, num_workers: int = 4, seed: int = 0, max_logs: Optional[int] = None):
+                 batch_size: int = 4, num_workers: int = 4, seed: int = 0, max_logs: Optional[int] = None,
+                 max_skipped_fraction: float = 0.05):
         super().__init__()
         self.kw = dict(root=root, split=split, cameras=list(cameras), history_frames=history_frames,
                        future_frames=future_frames, image_size=tuple(image_size), frame_interval=frame_interval)
         self.val_fraction, self.batch_size, self.num_workers = val_fraction, batch_size, num_workers
-        self.seed, self.max_logs = seed, max_logs
+        self.seed, self.max_logs, self.max_skipped_fraction = seed, max_logs, max_skipped_fraction
         self.train_set = self.val_set = None
+        self.skipped: Dict[str, int] = {}
+        self.windows = 0
 
     def setup(self, stage: Optional[str] = None) -> None:
         if self.train_set is None:
             self.train_set, self.val_set = clip_datasets(**self.kw, val_fraction=self.val_fraction,
                                                          max_logs=self.max_logs)
+            index = self.train_set.dataset.index
+            self.skipped, self.windows = {k: v for k, v in index.skipped.items() if v}, len(index)
+            self._check_training_data()
+
+    def skipped_line(self) -> str:
+        """How many clip windows were skipped, why, and their share of all windows (printed by pretrain)."""
+        total = sum(self.skipped.values())
+        share = total / max(1, total + self.windows)
+        reasons = ", ".join(f"{v} for {k.replace('_', ' ')}" for k, v in self.skipped.items())
+        return f"skipped clip windows: {total} of {total + self.windows} ({share:.1%})" + (f": {reasons}" if reasons else "")
+
+    def _check_training_data(self) -> None:
+        """No training batch, or more skipped windows than ``max_skipped_fraction``, is an error: a run
+        would train on nothing (and write an empty checkpoint path), or on a silently smaller set."""
+        total = sum(self.skipped.values())
+        if total / max(1, total + self.windows) > self.max_skipped_fraction:
+            raise ValueError(f"{self.skipped_line()} in {self.kw['root']}/navsim_logs/{self.kw['split']}, above "
+                             f"data.max_skipped_fraction={self.max_skipped_fraction}; repair the data (missing camera "
+                             "images?) or raise the threshold")
+        if len(self.train_set) // self.batch_size == 0:
+            raise ValueError(f"no training batches: {len(self.train_set)} training clip windows in "
+                             f"{self.kw['root']}/navsim_logs/{self.kw['split']}, fewer than data.batch_size="
+                             f"{self.batch_size} ({len(self.val_set)} more are held out for validation)")
 
     def _batches_done(self) -> int:
         trainer = self.trainer
@@ -259,7 +291,10 @@ def run_pretrain(cfg: DictConfig) -> Dict[str, Any]:
     trainer.fit(module, datamodule=datamodule, ckpt_path=cfg.resume)
     last = checkpoint_cb.last_model_path or checkpoint_cb.best_model_path
     losses = torch.stack(module.losses).float().tolist() if module.losses else []
-    return {"checkpoint": last, "losses": losses, "output_dir": str(out_dir),
+    if not last:
+        raise ValueError(f"the run in {out_dir} wrote no checkpoint ({len(losses)} training steps ran; trainer.max_steps="
+                         f"{cfg.trainer.max_steps}, trainer.max_epochs={cfg.trainer.max_epochs})")
+    return {"checkpoint": last, "losses": losses, "output_dir": str(out_dir), "skipped": datamodule.skipped_line(),
             "val": {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}}
 
 
@@ -282,6 +317,10 @@ def pretrain_cli(argv: Optional[List[str]] = None) -> int:
     parser.add_argument("--resume", type=Path, default=None,
                         help="resume from this checkpoint; any file name works, e.g. Lightning's 'epoch=1-step=14.ckpt' "
                              "(the override form needs Hydra quoting: resume=\"'PATH'\")")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="output_dir holds an earlier run: delete its checkpoints and config.yaml and start again")
+    parser.add_argument("--allow-config-change", action="store_true",
+                        help="--resume with a model config that differs from the checkpoint's (each difference printed)")
     parser.add_argument("overrides", nargs="*")
     args = parser.parse_args(argv)
     cfg = compose_config(args.overrides, args.config_name)
@@ -292,7 +331,25 @@ def pretrain_cli(argv: Optional[List[str]] = None) -> int:
     if args.print_config:
         print(OmegaConf.to_yaml(cfg))
         return 0
-    result = run_pretrain(cfg)
+    values = OmegaConf.to_container(cfg, resolve=True)
+    validate_pretrain_config(values)
+    out_dir = Path(cfg.output_dir)
+    check_output_dir(out_dir, inputs=[args.resume] if args.resume else (), option="output_dir")
+    if cfg.resume:
+        model_config = stage1_model_config(dict(values["model"]), values["data"]).to_dict()
+        for line in check_resume_checkpoint(Path(cfg.resume), model_config, args.allow_config_change):
+            print(f"wajepa pretrain: warning: config changed on resume (--allow-config-change): {line}")
+    if os.environ.get("LOCAL_RANK", "0") == "0" and os.environ.get("NODE_RANK", "0") == "0":
+        # rank 0 only: Lightning's DDP launcher starts the other ranks with this command line after rank 0
+        # has written config.yaml into output_dir
+        for line in check_output_dir_unused(out_dir, resume=bool(cfg.resume), overwrite=args.overwrite):
+            print(f"wajepa pretrain: {line}")
+    try:
+        result = run_pretrain(cfg)
+    except (ValueError, NonFiniteLossError) as error:  # bad data, a diverged run: named, no traceback
+        print(f"wajepa pretrain: error: {error}", file=sys.stderr)
+        return 1
+    print(f"wajepa pretrain: {result['skipped']}")
     print(f"Stage-1 checkpoint: {result['checkpoint']}")
     print(f"logs: {result['output_dir']}")
     return 0

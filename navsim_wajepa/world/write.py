@@ -6,6 +6,7 @@ the ``wajepa make-world`` command."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import pickle
@@ -13,9 +14,9 @@ import shutil
 import sys
 import tempfile
 from pathlib import Path
-from typing import List, Optional, Sequence, Tuple
+from typing import Iterator, List, Optional, Sequence, Tuple
 
-from navsim_wajepa.fileio import atomic_write_text, write_portable_pickle
+from navsim_wajepa.fileio import atomic_write_text, check_output_dir, write_portable_pickle
 from navsim_wajepa.world.logs import build_log_world, make_renderer, render_log, world_record
 from navsim_wajepa.world.maps import write_maps
 from navsim_wajepa.world.render import camera_rig
@@ -69,6 +70,13 @@ def _conflicts(out: Path, paths: Sequence[str]) -> List[str]:
     return found
 
 
+def conflicting_paths(out_dir, split: str, maps: Optional[bool] = None) -> List[str]:
+    """What writing ``split`` into ``out_dir`` would replace that ``make-world`` did not write there
+    (empty: the write needs no ``overwrite``); ``maps=None`` as in ``write_world``."""
+    maps_on = _geopandas_available() if maps is None else bool(maps)
+    return _conflicts(Path(out_dir).expanduser().resolve(), _replaced_paths(split, maps_on))
+
+
 _move = os.replace  # one rename; a module attribute so that a test can cut a commit short
 
 
@@ -113,6 +121,40 @@ def _pid_alive(pid: int) -> bool:
     except PermissionError:
         return True
     return True
+
+
+LOCK_NAME = ".{name}.make-world.lock"  # beside the target: holds the pid of the run writing it
+
+
+@contextlib.contextmanager
+def world_lock(out: Path) -> Iterator[None]:
+    """Hold the lock of the world folder ``out`` while a world is written into it: two runs into one
+    folder at once would each replace the other's world. A lock whose process is gone (kill -9) is
+    taken over; a live one is a ``WorldLockedError`` naming that process."""
+    lock = out.parent / LOCK_NAME.format(name=out.name)
+    for _ in range(2):
+        try:
+            handle = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            text = lock.read_text().strip() if lock.is_file() else ""
+            if text.isdigit() and _pid_alive(int(text)) and int(text) != os.getpid():
+                raise WorldLockedError(f"{out} is being written by another make-world (process {text}, lock {lock}); "
+                                       "wait for it to finish, or write into another folder") from None
+            lock.unlink(missing_ok=True)  # left by a run that was killed: take it over
+            continue
+        with os.fdopen(handle, "w") as fh:
+            fh.write(f"{os.getpid()}\n")
+        break
+    else:
+        raise WorldLockedError(f"could not take the lock {lock} of {out}")
+    try:
+        yield
+    finally:
+        lock.unlink(missing_ok=True)
+
+
+class WorldLockedError(FileExistsError):
+    """Another live process holds the lock of the world folder (``world_lock``)."""
 
 
 def recover_interrupted(out: Path) -> List[str]:
@@ -177,6 +219,15 @@ def write_world(
         raise ImportError("maps=True needs geopandas and pyogrio: pip install 'navsim-wajepa[maps]'")
     out = Path(out_dir).expanduser().resolve()
     out.parent.mkdir(parents=True, exist_ok=True)
+    with world_lock(out):
+        return _write_world_locked(out, split, num_logs, num_frames, seed, image_size, maps_on, two_stage,
+                                   two_stage_scenes_per_log, write_lidar, jpeg_quality, progress, mix, overwrite)
+
+
+def _write_world_locked(out: Path, split: str, num_logs: int, num_frames: int, seed: int, image_size: Tuple[int, int],
+                        maps_on: bool, two_stage: bool, two_stage_scenes_per_log: int, write_lidar: bool,
+                        jpeg_quality: int, progress: bool, mix, overwrite: bool) -> WorldInfo:
+    """``write_world`` once its arguments are checked and the folder's lock is held."""
     recovered = recover_interrupted(out)
     paths = _replaced_paths(split, maps_on)
     conflicts = _conflicts(out, paths)
@@ -289,6 +340,7 @@ def make_world_cli(argv: List[str]) -> int:
     parser.add_argument("--overwrite", action="store_true",
                         help="replace this split's logs, sensors and configs (and maps make-world did not write) if present")
     args = parser.parse_args(argv)
+    check_output_dir(args.out, option="OUT")
     try:
         info = write_world(
             args.out, split=args.split, num_logs=args.logs, num_frames=args.frames, seed=args.seed, image_size=args.image_size,
@@ -297,6 +349,9 @@ def make_world_cli(argv: List[str]) -> int:
         )
     except (ValueError, FileExistsError, ImportError) as error:
         print(f"wajepa make-world: error: {error}", file=sys.stderr)  # the message alone, no traceback
+        return 2
+    except PermissionError as error:
+        print(f"wajepa make-world: error: cannot write {error.filename}: {error.strerror}", file=sys.stderr)
         return 2
     for line in info.recovered:
         print(line)
