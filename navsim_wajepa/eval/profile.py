@@ -467,6 +467,7 @@ def profile_cli(argv: Optional[List[str]] = None) -> int:
     parser.add_argument("--stage1-clips", type=int, default=NAVTRAIN_SAMPLES, help="clips in one Stage-1 epoch")
     parser.add_argument("--memory-gb", type=float, default=80.0, help="memory the batch-size estimate is for")
     parser.add_argument("--json", type=Path, default=None, help="also write the results here")
+    parser.add_argument("--force", action="store_true", help="let --json replace an existing file that is not JSON")
     parser.add_argument("--compare-checkpointing", action="store_true",
                         help="also run the Stage-2 step with activation checkpointing flipped, for its memory and time")
     parser.add_argument("--single-pass", action="store_true",
@@ -482,7 +483,7 @@ def profile_cli(argv: Optional[List[str]] = None) -> int:
     if args.json is not None:
         from ..fileio import check_output_file
 
-        check_output_file(args.json, kinds=("JSON",), option="--json")
+        check_output_file(args.json, kinds=("JSON",), force=args.force, option="--json")
     try:
         overrides = {**(tiny_overrides() if args.tiny else {}), **parse_overrides(args.overrides)}
         if torch.device(args.device).type == "cpu":

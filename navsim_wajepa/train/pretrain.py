@@ -318,7 +318,7 @@ def pretrain_cli(argv: Optional[List[str]] = None) -> int:
                         help="resume from this checkpoint; any file name works, e.g. Lightning's 'epoch=1-step=14.ckpt' "
                              "(the override form needs Hydra quoting: resume=\"'PATH'\")")
     parser.add_argument("--overwrite", action="store_true",
-                        help="output_dir holds an earlier run: delete its checkpoints and config.yaml and start again")
+                        help="output_dir holds an earlier run: delete its checkpoints and start again")
     parser.add_argument("--allow-config-change", action="store_true",
                         help="--resume with a model config that differs from the checkpoint's (each difference printed)")
     parser.add_argument("overrides", nargs="*")

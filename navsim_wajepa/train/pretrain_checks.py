@@ -60,27 +60,22 @@ def validate_pretrain_config(cfg: Dict[str, Any]) -> None:
         raise PretrainConfigError(f"data.cameras={cameras!r}: expected a non-empty list of camera names")
 
 
-RUN_FILES = ("checkpoints", "config.yaml")  # what a run leaves in its output_dir
-
-
 def check_output_dir_unused(out_dir: Path, resume: bool, overwrite: bool) -> List[str]:
     """A fresh run into a folder that holds another run's checkpoints would leave that run's
     ``last.ckpt`` beside its own ``last-v1.ckpt`` (and the README's Stage-2 command would pick the old
-    one): refused unless ``resume`` (the run continues) or ``overwrite`` (the old run's checkpoints and
-    config are deleted, and listed in the returned lines)."""
-    found = [name for name in RUN_FILES if (out_dir / name).exists()]
-    if (out_dir / "checkpoints").is_dir() and not any((out_dir / "checkpoints").iterdir()):
-        found.remove("checkpoints")
+    one): refused unless ``resume`` (the run continues) or ``overwrite`` (the old run's checkpoints are
+    deleted, and listed in the returned lines). A folder with a ``config.yaml`` but no checkpoint (a
+    run that failed before its first one) is not a run to protect."""
+    folder = out_dir / "checkpoints"
+    found = sorted(p.name for p in folder.glob("*.ckpt")) if folder.is_dir() else []
     if not found or resume:
         return []
     if not overwrite:
-        raise PretrainConfigError(f"output_dir {out_dir} holds an earlier run ({', '.join(found)}); pass --resume "
-                                  "CHECKPOINT to continue it, --overwrite to delete its checkpoints and start again, "
-                                  "or choose another output_dir=")
-    for name in found:
-        path = out_dir / name
-        shutil.rmtree(path) if path.is_dir() else path.unlink()
-    return [f"deleted the earlier run's {name} in {out_dir} (--overwrite)" for name in found]
+        raise PretrainConfigError(f"output_dir {out_dir} holds an earlier run ({', '.join(found)} in {folder}); pass "
+                                  "--resume CHECKPOINT to continue it, --overwrite to delete its checkpoints and start "
+                                  "again, or choose another output_dir=")
+    shutil.rmtree(folder)
+    return [f"deleted the earlier run's checkpoints in {folder} ({', '.join(found)}; --overwrite)"]
 
 
 def check_resume_checkpoint(path: Path, model_config: Dict[str, Any], allow_config_change: bool) -> List[str]:
