@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Callable, Dict, List, Tuple
 
 import pytest
-from conftest import assert_unchanged, snapshot
+from fault_helpers import assert_unchanged, snapshot
 from test_stats import write_one_stage_csv
 
 from navsim_wajepa.cli import COMMANDS
