@@ -28,6 +28,7 @@ import argparse
 import csv
 import io
 import json
+import math
 import re
 import sys
 from dataclasses import dataclass
@@ -120,10 +121,23 @@ def _read_eval(path: Path) -> Dict[str, float]:
         data = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as error:
         raise HugsimStatsError(f"{path}: unreadable eval.json: {error}") from None
+    if not isinstance(data, dict):
+        raise HugsimStatsError(f"{path}: eval.json holds a {type(data).__name__}, expected an object with {list(METRICS)}")
     missing = [m for m in METRICS if m not in data]
     if missing:
         raise HugsimStatsError(f"{path}: eval.json lacks {missing} (expected HUGSIM's {list(METRICS)})")
-    return {m: float(data[m]) for m in METRICS}
+    return {m: _score(path, m, data[m]) for m in METRICS}
+
+
+def _score(path: Path, metric: str, raw: object) -> float:
+    """One metric of an eval.json: a finite number in [0, 1] (every HUGSIM metric is a rate or a score
+    in [0, 1]); anything else is named, never averaged in."""
+    if isinstance(raw, bool) or not isinstance(raw, (int, float)):
+        raise HugsimStatsError(f"{path}: {metric!r} is {raw!r}; expected a number in [0, 1]")
+    value = float(raw)
+    if not (math.isfinite(value) and 0.0 <= value <= 1.0):
+        raise HugsimStatsError(f"{path}: {metric!r} is {raw!r}; expected a finite number in [0, 1]")
+    return value
 
 
 def read_episodes(results: Path, scenarios: Path, agent: Optional[str] = None) -> List[Episode]:
@@ -136,15 +150,28 @@ def read_episodes(results: Path, scenarios: Path, agent: Optional[str] = None) -
         raise HugsimStatsError(f"no scenario YAMLs under {scenarios}")
     episodes, seen = [], set()
     folders = {d: _agent_folders(results, d, agent) for d in DATASETS}
+    if agent is not None and not any(folders.values()):
+        raise HugsimStatsError(f"--agent {agent}: no folder {', '.join(p + agent for p in OUTPUT_PREFIX.values())} "
+                               f"in {results} (found {sorted(p.name for p in results.iterdir() if p.is_dir())})")
     for path in files:
         dataset, level, name = _scenario_label(path, scenarios)
         if (dataset, name) in seen:
             raise HugsimStatsError(f"{path}: episode {dataset}/{name} is listed twice")
         seen.add((dataset, name))
         folder = folders[dataset]
+        if folder is None:  # every episode would count as 0 (or vanish) without a word
+            raise HugsimStatsError(
+                f"{path}: no results folder {OUTPUT_PREFIX[dataset]}<agent>/ for dataset {dataset} in {results} (found "
+                f"{sorted(p.name for p in results.iterdir() if p.is_dir())}); HUGSIM names it {OUTPUT_PREFIX[dataset]}"
+                "<agent>: check the prefix, or leave this dataset's YAMLs out of --scenarios")
         eval_json = folder / name / "eval.json" if folder is not None else None
         scores = _read_eval(eval_json) if eval_json is not None and eval_json.is_file() else None
         episodes.append(Episode(dataset, level, name, scores))
+    listed = {e.dataset for e in episodes}
+    for dataset, folder in folders.items():
+        if folder is not None and dataset not in listed and any(folder.glob("*/eval.json")):
+            raise HugsimStatsError(f"{folder} holds {dataset} results but {scenarios} has no {dataset} scenario YAML: "
+                                   "its episodes would be dropped; add the YAMLs, or move that folder away")
     return episodes
 
 
@@ -233,7 +260,7 @@ def hugsim_stats_cli(argv: Optional[List[str]] = None) -> int:
         result = aggregate(read_episodes(args.results, args.scenarios, args.agent), args.missing)
     except HugsimStatsError as error:
         print(f"wajepa hugsim-stats: error: {error}", file=sys.stderr)
-        return 1
+        return 2
     sys.stdout.write(format_tables(result, args.format))
     return 0
 
