@@ -199,6 +199,9 @@ def _as_float(path: str, row_token: str, column: str, raw: Any) -> float:
             f"{path}: column {column!r} of summary row {row_token!r} is {raw!r}; expected a finite number "
             "(NAVSIM writes NaN when no scenario was scored, or when the two-stage aggregation failed)"
         )
+    if not 0.0 <= value <= 1.0:
+        raise ScoreCSVError(f"{path}: column {column!r} of summary row {row_token!r} is {raw!r}; NAVSIM's scores and "
+                            "sub-metrics are in [0, 1]")
     return value
 
 
