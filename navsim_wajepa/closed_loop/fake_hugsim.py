@@ -25,6 +25,8 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from .pipes import read_message, write_message
+
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
 HEIGHT, WIDTH = 450, 800
 DT = 0.25
@@ -55,7 +57,8 @@ def cam_params() -> Dict[str, Dict[str, Any]]:
 class FakeHugsim:
     """One episode of the protocol on the CPU (see the module docstring)."""
 
-    def __init__(self, episode_dir: Path, data_type: str = "nuscenes", command: int = 2, seed: int = 0):
+    def __init__(self, episode_dir: Path, data_type: str = "nuscenes", command: int = 2, seed: int = 0,
+                 client: Optional[subprocess.Popen] = None, timeout: Optional[float] = None):
         self.dir = Path(episode_dir)
         self.dir.mkdir(parents=True, exist_ok=True)
         self.data_type, self.command = data_type, int(command)
@@ -66,9 +69,14 @@ class FakeHugsim:
         self.step_index = 0
         self.params = cam_params()
         self.plans: List[Optional[np.ndarray]] = []
+        # a client that exited (or never opened its pipes) is a PeerGoneError, not a wait forever
+        self.alive = (lambda: client.poll() is None) if client is not None else (lambda: True)
+        self.timeout = timeout
         for name in ("obs_pipe", "plan_pipe"):
-            if not (self.dir / name).exists():
+            try:
                 os.mkfifo(self.dir / name)
+            except FileExistsError:  # made by the client, which may start first
+                pass
 
     def _image(self, camera: str) -> np.ndarray:
         if "BACK" in camera and self.data_type in ("waymo", "kitti360"):
@@ -114,10 +122,8 @@ class FakeHugsim:
 
     def exchange(self) -> Optional[np.ndarray]:
         """One step: send (obs, info), read the plan, check it, apply it."""
-        with open(self.dir / "obs_pipe", "wb") as handle:
-            handle.write(pickle.dumps(self.observation()))
-        with open(self.dir / "plan_pipe", "rb") as handle:
-            plan = pickle.loads(handle.read())
+        write_message(self.dir / "obs_pipe", pickle.dumps(self.observation()), self.alive, self.timeout)
+        plan = pickle.loads(read_message(self.dir / "plan_pipe", self.alive, self.timeout))
         self.plans.append(plan)
         self.step_index += 1
         if plan is not None:
@@ -126,8 +132,7 @@ class FakeHugsim:
         return plan
 
     def send_done(self) -> None:
-        with open(self.dir / "obs_pipe", "wb") as handle:
-            handle.write(pickle.dumps("Done"))
+        write_message(self.dir / "obs_pipe", pickle.dumps("Done"), self.alive, self.timeout)
 
 
 def check_plan(plan: Any) -> None:
@@ -143,9 +148,10 @@ def run_episode(client_argv: Sequence[str], episode_dir: Path, steps: int, data_
                 command: int = 2, timeout: float = 100.0) -> Dict[str, Any]:
     """Launch the client as HUGSIM does (``<launcher> <cuda id> <episode dir>``, here any argv with the
     episode folder appended), run ``steps`` exchanges, send ``'Done'`` and wait for the client to exit."""
-    sim = FakeHugsim(episode_dir, data_type=data_type, command=command)
+    Path(episode_dir).mkdir(parents=True, exist_ok=True)
     with open(Path(episode_dir) / "output.txt", "w") as log:
         process = subprocess.Popen([*client_argv, str(episode_dir)], stdout=log, stderr=subprocess.STDOUT)
+        sim = FakeHugsim(episode_dir, data_type=data_type, command=command, client=process, timeout=timeout)
         try:
             for _ in range(steps):
                 sim.exchange()

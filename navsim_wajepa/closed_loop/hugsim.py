@@ -34,10 +34,12 @@ import sys
 import traceback
 from collections import deque
 from pathlib import Path
-from typing import Any, Deque, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Callable, Deque, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
+
+from .pipes import PeerGoneError, parent_alive, read_message, write_message
 
 HUGSIM_TO_NAVSIM_CAMERAS: Dict[str, str] = {
     "CAM_FRONT_LEFT": "cam_l0", "CAM_FRONT": "cam_f0", "CAM_FRONT_RIGHT": "cam_r0", "CAM_BACK": "cam_b0",
@@ -171,13 +173,18 @@ class HugsimPlanner:
 
 
 def _fifo(path: Path) -> None:
-    if not path.exists():
+    try:
         os.mkfifo(path)
+    except FileExistsError:  # made by the simulator (or an earlier episode)
+        pass
 
 
-def serve(planner: HugsimPlanner, episode_dir: Path, max_steps: Optional[int] = None) -> int:
+def serve(planner: HugsimPlanner, episode_dir: Path, max_steps: Optional[int] = None,
+          alive: Callable[[], bool] = lambda: True) -> int:
     """Answer HUGSIM over ``obs_pipe`` / ``plan_pipe`` in ``episode_dir`` until ``'Done'``; returns the
-    number of plans sent. The per-step seed is ``planner.seed + step``."""
+    number of plans sent. The per-step seed is ``planner.seed + step``. ``alive()`` (checked each second
+    while waiting) says whether the simulator still runs: a simulator that died without ``'Done'`` is
+    a ``PeerGoneError``, so the client exits instead of waiting forever as an orphan."""
     episode_dir = Path(episode_dir)
     obs_pipe, plan_pipe = episode_dir / "obs_pipe", episode_dir / "plan_pipe"
     _fifo(obs_pipe)
@@ -185,8 +192,7 @@ def serve(planner: HugsimPlanner, episode_dir: Path, max_steps: Optional[int] = 
     planner.reset()
     sent = 0
     while max_steps is None or sent < max_steps:
-        with open(obs_pipe, "rb") as handle:
-            message = handle.read()
+        message = read_message(obs_pipe, alive)
         try:
             payload = pickle.loads(message)
         except Exception:  # e.g. a numpy-2 pickle read by numpy 1: answer None rather than go silent
@@ -201,10 +207,20 @@ def serve(planner: HugsimPlanner, episode_dir: Path, max_steps: Optional[int] = 
                 plan = planner.step(obs, info)
             except Exception:
                 _log_error(episode_dir, f"step {sent}")
-        with open(plan_pipe, "wb") as handle:
-            handle.write(pickle.dumps(plan))
+        write_message(plan_pipe, pickle.dumps(plan), alive)
         sent += 1
     return sent
+
+
+def answer_startup_failure(episode_dir: Path, alive: Callable[[], bool], timeout: float = 600.0) -> None:
+    """A client that cannot start (a missing checkpoint, a bad config) still answers the simulator's
+    first observation, with ``None`` (HUGSIM then ends the episode), so that the simulator is not left
+    waiting on a pipe nobody opens; the cause is in ``wajepa_client_errors.log``."""
+    episode_dir = Path(episode_dir)
+    _fifo(episode_dir / "obs_pipe")
+    _fifo(episode_dir / "plan_pipe")
+    read_message(episode_dir / "obs_pipe", alive, timeout)
+    write_message(episode_dir / "plan_pipe", pickle.dumps(None), alive, timeout)
 
 
 def _log_error(episode_dir: Path, what: str) -> None:
@@ -246,8 +262,21 @@ def client_cli(argv: Optional[List[str]] = None) -> int:
     args = parser.parse_args(argv)
     if not args.episode_dir.is_dir():
         parser.error(f"no episode folder {args.episode_dir}")
-    agent = load_agent(args.checkpoint, args.overrides, args.agent_config, args.device)
-    sent = serve(HugsimPlanner(agent, command=args.command, seed=args.seed), args.episode_dir)
+    alive = parent_alive(os.getppid())  # HUGSIM launches the client (scripts/hugsim_client.sh execs it)
+    try:
+        agent = load_agent(args.checkpoint, args.overrides, args.agent_config, args.device)
+    except Exception as error:  # noqa: BLE001 - any start-up failure is answered, logged and named
+        _log_error(args.episode_dir, f"start-up ({type(error).__name__}: {error})")
+        try:
+            answer_startup_failure(args.episode_dir, alive)
+        except PeerGoneError as gone:
+            print(f"wajepa hugsim client: {gone}", file=sys.stderr)
+        return 1
+    try:
+        sent = serve(HugsimPlanner(agent, command=args.command, seed=args.seed), args.episode_dir, alive=alive)
+    except PeerGoneError as error:
+        print(f"wajepa hugsim client: error: the simulator is gone without 'Done': {error}", file=sys.stderr)
+        return 1
     print(f"wajepa hugsim client: {sent} plans sent, episode done")
     return 0
 

@@ -1,0 +1,79 @@
+"""HUGSIM's named pipes, opened so that neither side waits forever for a peer that is gone: a
+FIFO is opened non-blocking and polled once a second, and between polls ``alive()`` says whether
+the other side still exists (the client checks that its simulator, the process that launched it,
+is still its parent; the fake simulator checks that the client process runs) and ``deadline``
+bounds the wait. Either failure is a ``PeerGoneError`` naming the pipe."""
+
+from __future__ import annotations
+
+import errno
+import os
+import select
+import time
+from pathlib import Path
+from typing import Callable, Optional
+
+POLL_S = 1.0
+
+
+class PeerGoneError(RuntimeError):
+    """The process on the other end of a pipe exited, or did not answer in time."""
+
+
+def _check(path: Path, alive: Callable[[], bool], deadline: Optional[float], what: str) -> None:
+    if not alive():
+        raise PeerGoneError(f"{path}: the other side exited while this side waited to {what}")
+    if deadline is not None and time.monotonic() > deadline:
+        raise PeerGoneError(f"{path}: no answer in time while waiting to {what}")
+
+
+def read_message(path: Path, alive: Callable[[], bool] = lambda: True, timeout: Optional[float] = None) -> bytes:
+    """One message: wait for a writer (checking ``alive`` and the timeout), then read to EOF."""
+    deadline = None if timeout is None else time.monotonic() + timeout
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    try:
+        poller = select.poll()
+        poller.register(fd, select.POLLIN | select.POLLHUP)
+        while not poller.poll(int(POLL_S * 1000)):  # Linux: no POLLHUP before a writer has connected
+            _check(path, alive, deadline, "read")
+        os.set_blocking(fd, True)
+        chunks = []
+        while True:
+            chunk = os.read(fd, 1 << 20)
+            if not chunk:
+                return b"".join(chunks)
+            chunks.append(chunk)
+    finally:
+        os.close(fd)
+
+
+def write_message(path: Path, data: bytes, alive: Callable[[], bool] = lambda: True,
+                  timeout: Optional[float] = None) -> None:
+    """One message: wait for a reader (checking ``alive`` and the timeout), then write and close."""
+    deadline = None if timeout is None else time.monotonic() + timeout
+    while True:
+        try:
+            fd = os.open(path, os.O_WRONLY | os.O_NONBLOCK)
+            break
+        except OSError as error:
+            if error.errno != errno.ENXIO:  # ENXIO: no reader yet
+                raise
+        _check(path, alive, deadline, "write")
+        time.sleep(min(POLL_S, 0.05))
+    try:
+        os.set_blocking(fd, True)
+        with os.fdopen(fd, "wb", closefd=True) as handle:
+            fd = -1
+            handle.write(data)
+    finally:
+        if fd != -1:
+            os.close(fd)
+
+
+def parent_alive(parent_pid: int) -> Callable[[], bool]:
+    """``alive`` for a client launched by its simulator: the parent is still the one that launched it
+    (an orphan is re-parented to init or a subreaper)."""
+    return lambda: os.getppid() == parent_pid
+
+
+__all__ = ["PeerGoneError", "read_message", "write_message", "parent_alive"]
