@@ -36,11 +36,16 @@ class WAJEPATargetBuilder(AbstractTargetBuilder):
     def compute_targets(self, scene: Scene) -> Dict[str, Tensor]:
         cfg = self._config
         poses = np.asarray(scene.get_future_trajectory(self._num_poses).poses, dtype=np.float64)
-        if poses.shape != (self._num_poses, 3) or not np.isfinite(poses).all():
-            raise ValueError(
-                f"scene {scene.scene_metadata.initial_token}: future trajectory must be finite with shape "
-                f"({self._num_poses}, 3), got {poses.shape}"
-            )
+        meta = scene.scene_metadata
+        where = f"log {getattr(meta, 'log_name', '?')}, scene {meta.initial_token}"
+        if poses.shape != (self._num_poses, 3):
+            raise ValueError(f"{where}: future trajectory must have shape ({self._num_poses}, 3), got {poses.shape}")
+        if not np.isfinite(poses).all():
+            bad = int(np.argmin(np.isfinite(poses).all(axis=1)))
+            history = int(getattr(meta, "num_history_frames", 4))
+            raise ValueError(f"{where}: future pose {bad + 1} of {self._num_poses} (frame {history + bad} of the scene, "
+                             f"counting from 0) is not finite: {poses[bad].tolist()}; the log's ego pose there holds "
+                             "NaN or inf (wajepa action-stats --logs names the frame in the log)")
         trajectory = torch.from_numpy(poses.astype(np.float32))
         targets: Dict[str, Tensor] = {
             "trajectory": trajectory,

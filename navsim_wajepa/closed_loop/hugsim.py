@@ -32,6 +32,7 @@ import os
 import pickle
 import sys
 import traceback
+import warnings
 from collections import deque
 from pathlib import Path
 from typing import Any, Callable, Deque, Dict, List, Optional, Sequence, Tuple
@@ -49,6 +50,8 @@ HUGSIM_COMMAND_TO_NAVSIM = {0: 2, 1: 0, 2: 1}
 STRAIGHT = 1
 STEPS_PER_HISTORY_FRAME = 2  # 0.5 s history spacing / 0.25 s HUGSIM step
 COMMANDS = ("ground_truth", "straight")
+HUGSIM_IMAGE_SIZE = (450, 800)  # (height, width) of HUGSIM's cameras
+_WARNED_SIZES: set = set()
 
 
 class HugsimInputError(ValueError):
@@ -83,6 +86,11 @@ def _camera_image(obs: Dict[str, Any], name: str) -> np.ndarray:
     image = np.asarray(rgb[name])
     if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
         raise HugsimInputError(f"obs['rgb'][{name!r}] must be uint8 (H, W, 3), got {image.dtype} {image.shape}")
+    if image.shape[:2] != HUGSIM_IMAGE_SIZE and (name, image.shape) not in _WARNED_SIZES:
+        _WARNED_SIZES.add((name, image.shape))
+        warnings.warn(f"HUGSIM camera {name} is {image.shape[1]}x{image.shape[0]}, not HUGSIM's "
+                      f"{HUGSIM_IMAGE_SIZE[1]}x{HUGSIM_IMAGE_SIZE[0]}; it is cropped to the model's aspect and resized",
+                      stacklevel=2)
     return image
 
 

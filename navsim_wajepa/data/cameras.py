@@ -44,7 +44,7 @@ from __future__ import annotations
 import io
 import warnings
 from pathlib import Path
-from typing import Any, List, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
@@ -181,6 +181,22 @@ def preprocess_image(image: Any, size: Sequence[int] = DEFAULT_IMAGE_SIZE, name:
     return _crop_resize_hwc(array, box, (height, width))
 
 
+_STREAM_SIZES: Dict[str, Tuple[int, int]] = {}  # camera folder -> the size of its first frame
+_WARNED_SIZES: set = set()
+
+
+def warn_odd_frame_size(stream: str, height: int, width: int, source: str) -> None:
+    """Warn (once per stream and size) when a frame's size differs from the first frame of its stream
+    (the camera folder of a log): it is still cropped to the target aspect and resized, but a 200x300
+    frame in a 384x216 stream is a different image, not a different resolution of the same view."""
+    first = _STREAM_SIZES.setdefault(stream, (height, width))
+    if first != (height, width) and (stream, height, width) not in _WARNED_SIZES:
+        _WARNED_SIZES.add((stream, height, width))
+        warnings.warn(f"camera image {source} is {width}x{height}, the other frames of {stream} are "
+                      f"{first[1]}x{first[0]}; it is cropped to the model's aspect and resized like them",
+                      stacklevel=3)
+
+
 def is_jpeg(data: Union[bytes, bytearray, memoryview, np.ndarray]) -> bool:
     """JPEG files start with the SOI marker FF D8 FF."""
     return bytes(data[:3]) == b"\xff\xd8\xff"
@@ -224,6 +240,8 @@ def decode_jpeg_to_size(
     try:
         if simplejpeg is not None:
             full_height, full_width, colorspace, _ = simplejpeg.decode_jpeg_header(data)
+            if source != "<jpeg bytes>":
+                warn_odd_frame_size(str(Path(source).parent), full_height, full_width, source)
             if colorspace in ("CMYK", "YCCK"):
                 raise CameraImageError(f"{source} {FOUR_CHANNEL_MESSAGE}")
             reduction = _dct_reduction(full_height, full_width, height, width)

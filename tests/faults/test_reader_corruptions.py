@@ -161,3 +161,21 @@ def test_a_corrupted_binary_file_is_read_or_named(tmp_path, kind, corruption):
         read(path)
     except error_type as error:
         assert str(path) in str(error)
+
+
+def test_an_odd_sized_frame_in_a_camera_stream_is_named_in_a_warning(tmp_path):
+    stream = tmp_path / "log" / "CAM_F0"
+    stream.mkdir(parents=True)
+    for k, (h, w) in enumerate([(216, 384), (216, 384), (200, 300)]):
+        (stream / f"{k}.jpg").write_bytes(encode_jpeg(np.full((h, w, 3), 100, np.uint8)))
+    load_camera_image(stream / "0.jpg", (32, 64))
+    load_camera_image(stream / "1.jpg", (32, 64))
+    with pytest.warns(UserWarning, match=r"2\.jpg is 300x200, the other frames of .*CAM_F0 are 384x216"):
+        assert load_camera_image(stream / "2.jpg", (32, 64)).shape == (3, 32, 64)
+
+
+def test_an_odd_sized_hugsim_camera_is_named_in_a_warning():
+    from navsim_wajepa.closed_loop.hugsim import _camera_image
+
+    with pytest.warns(UserWarning, match="HUGSIM camera CAM_FRONT is 100x100, not HUGSIM's 800x450"):
+        _camera_image({"rgb": {"CAM_FRONT": np.zeros((100, 100, 3), np.uint8)}}, "CAM_FRONT")

@@ -60,3 +60,19 @@ def test_one_inf_value_in_a_stage2_checkpoint_is_refused(tmp_path):
     restored = WAJEPAAgent(SAMPLING, tiny_agent_config(**CONFIG), checkpoint_path=str(ckpt))
     with pytest.raises(CheckpointError, match=rf"{name[len('agent.'):]} \(1 of"):
         restored.initialize()
+
+
+def test_the_target_builders_nan_pose_error_names_the_log_and_the_frame():
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from navsim_wajepa.agent.targets import WAJEPATargetBuilder
+
+    poses = np.zeros((8, 3))
+    poses[2, 0] = np.nan
+    scene = SimpleNamespace(scene_metadata=SimpleNamespace(log_name="2021.06.08.log", initial_token="tok0",
+                                                           num_history_frames=4),
+                            get_future_trajectory=lambda n: SimpleNamespace(poses=poses))
+    with pytest.raises(ValueError, match=r"log 2021\.06\.08\.log, scene tok0: future pose 3 of 8 \(frame 6 of the scene"):
+        WAJEPATargetBuilder(tiny_agent_config(**CONFIG)).compute_targets(scene)
