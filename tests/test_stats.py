@@ -39,11 +39,10 @@ def write_one_stage_csv(path: Path, score: float, tokens: Sequence[str] = TOKENS
         row: Dict[str, object] = {"token": token, "valid": True}
         row.update({m: float(rng.choice([0.0, 1.0])) for m in V2_SUB_METRICS})
         row["ego_progress"] = float(rng.uniform())
-        row["score"] = float(rng.uniform())
+        row["score"] = score  # the rows average to the value this test wants the file to report, as in NAVSIM
         rows.append(row)
     frame = pd.DataFrame(rows)[["token", "valid", *V2_SUB_METRICS, "score"]]
     average = frame[[*V2_SUB_METRICS, "score"]].mean(skipna=True).astype(object)
-    average["score"] = score  # the value this test wants the file to report
     average["token"] = "average_all_frames"
     average["valid"] = bool(frame["valid"].all())
     frame.loc[len(frame)] = average
@@ -83,10 +82,9 @@ def write_two_stage_csv(path: Path, combined: float, stage_one_ep: float = 0.8, 
 
 def write_v1_csv(path: Path, score: float) -> Path:
     """NAVSIM v1 run_pdm_score.py: 6 metrics + score, summary token 'average'."""
-    rows = [{"token": t, "valid": True, **{m: 1.0 for m in V1_SUB_METRICS}, "score": 0.8} for t in TOKENS]
+    rows = [{"token": t, "valid": True, **{m: 1.0 for m in V1_SUB_METRICS}, "score": score} for t in TOKENS]
     frame = pd.DataFrame(rows)
     average = frame.drop(columns=["token", "valid"]).mean(skipna=True).astype(object)
-    average["score"] = score
     average["token"], average["valid"] = "average", True
     frame.loc[len(frame)] = average
     frame.to_csv(path)

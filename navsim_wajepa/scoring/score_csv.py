@@ -52,7 +52,7 @@ import pandas as pd
 
 from ..eval.stats import SeedStats, format_table, seed_statistics
 from ..fileio import atomic_write_text, check_output_file
-from .score_rows import ScoreRowsError, check_distinct_files, check_scenario_rows
+from .score_rows import ScoreRowsError, check_distinct_files, check_scenario_rows, check_summary_agrees
 
 # NAVSIM column -> the paper's abbreviation.
 SUB_METRIC_NAMES: Dict[str, str] = {
@@ -246,6 +246,8 @@ def read_score_csv(path: str) -> ScoreFile:
         raise ScoreCSVError(f"{path}: summary row present but no per-scenario rows")
     try:
         check_scenario_rows(path, scenario_rows, columns)
+        if protocol in (ONE_STAGE, V1_PDMS):  # the two-stage summary rows are weighted combinations
+            check_summary_agrees(path, scenario_rows, values, summary_token)
     except ScoreRowsError as error:
         raise ScoreCSVError(str(error)) from None
     return ScoreFile(

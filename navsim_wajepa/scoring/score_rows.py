@@ -52,6 +52,21 @@ def check_scenario_rows(path: str, rows: pd.DataFrame, columns: Sequence[str]) -
                              f"{columns[0]!r} is NaN ({len(contradicting)} such row(s)); a scored scenario has a score")
 
 
+SUMMARY_TOLERANCE = 1e-6
+
+
+def check_summary_agrees(path: str, rows: pd.DataFrame, summary: Dict[str, float], summary_token: str) -> None:
+    """The summary row of a one-stage or v1 CSV is, in NAVSIM, the column mean of the per-scenario rows
+    (NaN skipped): a summary that disagrees with its own rows (an edited or merged file) is refused,
+    naming the column and both values, rather than trusted while the rows are ignored."""
+    for column, value in summary.items():
+        mean = float(pd.to_numeric(rows[column], errors="coerce").mean(skipna=True))
+        if mean == mean and abs(mean - value) > SUMMARY_TOLERANCE:
+            raise ScoreRowsError(f"{path}: the {summary_token!r} row says {column}={value!r}, but the mean of its "
+                                 f"{len(rows)} scenario rows is {mean!r}; NAVSIM writes that mean there, so the file "
+                                 "contradicts itself (edited, or rows added or dropped?)")
+
+
 def file_digest(path: str) -> str:
     with open(path, "rb") as handle:
         return hashlib.sha256(handle.read()).hexdigest()
@@ -83,4 +98,4 @@ def check_distinct_files(groups: Dict[str, Sequence[str]]) -> None:
                 by_seed_dir[key] = path
 
 
-__all__ = ["ScoreRowsError", "check_scenario_rows", "check_distinct_files", "file_digest"]
+__all__ = ["ScoreRowsError", "check_scenario_rows", "check_summary_agrees", "check_distinct_files", "file_digest"]

@@ -58,7 +58,16 @@ def _same_csv_in_both_groups(tmp: Path):
     return [a, b, "--no-human-filter", a], "same content"
 
 
+def _summary_contradicting_rows(tmp: Path):
+    a = write_one_stage_csv(tmp / "a.csv", 0.5, seed=1)
+    frame = pd.read_csv(a, index_col=0, dtype={"token": str})
+    frame.loc[frame["token"] == "average_all_frames", "score"] = 0.9  # the rows still average 0.5
+    frame.to_csv(a)
+    return [a, write_one_stage_csv(tmp / "b.csv", 0.6, seed=2)], "says score=0.9, but the mean of its 3 scenario rows is 0.5"
+
+
 ROWS = {
+    "a summary row that contradicts its scenario rows": _summary_contradicting_rows,
     "a byte-identical copy under another name is a second seed": _copy_under_another_name,
     "two CSVs in one seed_k folder are two seeds": _two_csvs_in_one_seed_folder,
     "a valid row with a NaN score": _valid_row_with_nan_score,
