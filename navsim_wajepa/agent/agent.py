@@ -33,6 +33,7 @@ from ..model.checkpoint import CheckpointError, load_lightning_state, load_state
 from ..model.image_encoders import transformers_version
 from ..model.wajepa import WAJEPA
 from ..train.callbacks import SOFTWARE_KEY, CameraListCallback, EMATargetCallback, LossTermsCallback
+from ..train.divergence import check_finite_loss
 from ..train.optim import build_optimizer
 from .cache_fingerprint import CacheFingerprintCallback
 from .config import WAJEPAAgentConfig
@@ -161,6 +162,8 @@ class WAJEPAAgent(AbstractAgent):
             self._real(features["history_actions"]), self._real(features["ego_state"]),
         )
         self.last_logs = logs
+        if self.training:  # NAVSIM's loop would log NaN and checkpoint NaN weights: stop the run instead
+            check_finite_loss(loss, "Stage-2 training step (WAJEPAAgent.compute_loss)", logs)
         return loss
 
     def get_optimizers(self) -> Dict[str, Any]:

@@ -12,6 +12,7 @@ from typing import Any, Dict, List, Optional, Sequence
 
 import torch
 
+from ..fileio import check_output_dir
 from .cells import StudyStateError
 from .curves import curve_steps
 from .protocol import PLANNER_KEYS, StudySettings, planner
@@ -69,8 +70,7 @@ def study_cli(argv: Optional[List[str]] = None) -> int:
         parser.add_argument(f"--{name}-steps", type=int, default=None, help=f"{name} training budget in optimiser steps")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
-    if args.out.exists() and not args.out.is_dir():
-        parser.error(f"--out {args.out}: expected a folder for the study's world, cells and results, found a file")
+    check_output_dir(args.out)
     threads = args.threads if args.threads is not None else max(1, min(os.cpu_count() or 1, 4))
     if threads < 1 or args.jobs < 1:
         parser.error(f"--threads and --jobs must be positive, got {threads} and {args.jobs}")
