@@ -50,7 +50,12 @@ from navsim_wajepa.agent.agent import WAJEPAAgent
 from navsim_wajepa.agent.config import WAJEPAAgentConfig
 from navsim_wajepa.agent.normalization import compute_action_stats
 from navsim_wajepa.devkit.training import train_agent
+from navsim_wajepa.agent import config as agent_config_module
 import pytorch_lightning as pl
+tree = Path(args["tree"]).resolve()
+if tree not in Path(agent_config_module.AGENT_CONFIG_DIR).resolve().parents:
+    raise SystemExit(f"the agent presets come from {agent_config_module.AGENT_CONFIG_DIR}, not from {tree}: "
+                     "install this tree (pip install -e .) before benchmarking it")
 
 s = StudySettings.quick().with_overrides(stage1_steps=args["stage1_steps"], stage2_steps=args["stage2_steps"])
 root = Path(args["world"])
@@ -107,7 +112,7 @@ print("RESULT " + json.dumps(out))
 def child(tree: Path, what: str, world: Path, threads: int, args, tmp: Path, concurrent: int = 1) -> list:
     """Run the child ``concurrent`` times at once; returns each one's result dict."""
     env = {**os.environ, "PYTHONPATH": str(tree), "OMP_NUM_THREADS": str(threads)}
-    payload = json.dumps({"what": what, "world": str(world), "threads": threads, "stage1_steps": args.stage1_steps,
+    payload = json.dumps({"what": what, "world": str(world), "tree": str(tree), "threads": threads, "stage1_steps": args.stage1_steps,
                           "stage2_steps": args.stage2_steps, "tmp": str(tmp)})
     procs = []
     for i in range(concurrent):
@@ -235,6 +240,9 @@ def main(argv=None) -> int:
     try:
         subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(reference), args.reference],
                        check=True, capture_output=True)
+        # the installed package maps navsim_wajepa.agent_configs to this tree's agent_configs/: give the reference
+        # tree its own, so that each tree reads its own presets
+        (reference / "navsim_wajepa" / "agent_configs").symlink_to("../agent_configs")
         world = tmp / "world"
         write_study_world(world, StudySettings.quick(), progress=False)
         identity = compare_maths(reference, world, args, tmp / "identity")

@@ -9,14 +9,15 @@ import json
 
 import pytest
 
+from navsim_wajepa.cli import main
 from navsim_wajepa.study.cells import CellStore, settings_fingerprint
-from navsim_wajepa.study.main import study_cli
 from navsim_wajepa.study.protocol import StudySettings
 
 
 def _run(argv, capsys):
+    """``wajepa study ARGV`` as the command line runs it: (exit code, stderr)."""
     try:
-        code = study_cli([str(a) for a in argv])
+        code = main(["study", *[str(a) for a in argv]])
     except SystemExit as exit_:
         code = exit_.code
     return code, capsys.readouterr().err
@@ -57,7 +58,7 @@ def test_an_out_path_that_is_a_file_is_refused_and_the_file_kept(tmp_path, capsy
     target = tmp_path / "results.json"
     target.write_text('{"mine": true}\n')
     code, err = _run(["--quick", "--out", target, "--no-progress"], capsys)
-    assert code == 2 and str(target) in err and "found a file" in err
+    assert code == 2 and str(target) in err and "is a file" in err and "Traceback" not in err
     assert target.read_text() == '{"mine": true}\n'
 
 
