@@ -100,6 +100,13 @@ def test_study_quick_runs_end_to_end_and_writes_its_table_json_and_plots(quick_s
     for text in ("ADE [m] per situation", "Collision rate per situation", "WA-JEPA blind", "Goals"):
         assert text in table
     assert any(g["goal"].startswith("vision scenes") for g in results["goals"])
+    probe = results["probe"]
+    assert set(probe["sources"]) == {"stage1", "random_init", "blind"}
+    for source, scores in probe["sources"].items():
+        assert scores["balanced_accuracy"]["n"] == len(quick.training_seeds), source
+        assert 0.0 <= scores["balanced_accuracy"]["mean"] <= 1.0
+    assert "Frozen-feature probe" in table
+    assert any(g["goal"].startswith("probe:") for g in results["goals"])
     for name in ("situation_ade.png", "situation_collisions.png", "bev_vision_scenes.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
 

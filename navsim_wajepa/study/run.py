@@ -304,15 +304,15 @@ class StudyRunner:
         """Compute ``cell`` from scratch and record it (its Stage-1 cell must be done)."""
         started = time.time()
         folder = self.store.start(cell.name)
+        if cell.kind == "probe":
+            self.store.finish(cell.name, {"kind": "probe", "source": cell.planner, "seed": cell.seed,
+                                          "scores": self._probe(cell), "wall_s": round(time.time() - started, 1)})
+            return
         p, s = planner(cell.planner), self.settings
         if cell.kind == "stage1":
             result = run_stage1(self.root, folder, s, p.stage1 or {}, cell.seed)
             self.store.finish(cell.name, {"kind": "stage1", "seed": cell.seed, "checkpoint": result["checkpoint"],
                                           "losses": result["losses"], "wall_s": round(time.time() - started, 1)})
-            return
-        if cell.kind == "probe":
-            self.store.finish(cell.name, {"kind": "probe", "source": cell.planner, "seed": cell.seed,
-                                          "scores": self._probe(cell), "wall_s": round(time.time() - started, 1)})
             return
         checkpoint = self.store.read(cell.stage1)["checkpoint"] if cell.stage1 else None
         preds, curve, losses = self._train_and_predict(p, cell.seed, checkpoint, folder)
