@@ -235,6 +235,10 @@ def main(argv=None) -> int:
     from navsim_wajepa.study.protocol import StudySettings
     from navsim_wajepa.study.run import write_study_world
 
+    known = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--verify", "--quiet", f"{args.reference}^{{commit}}"],
+                           capture_output=True, text=True)
+    if known.returncode != 0:
+        parser.error(f"--reference {args.reference}: not a commit of {REPO} (a clone needs its history: git fetch --unshallow)")
     tmp = Path(tempfile.mkdtemp(prefix="bench_study_step_"))
     reference = tmp / "reference"
     try:

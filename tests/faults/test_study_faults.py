@@ -88,3 +88,18 @@ def test_resume_with_other_settings_names_every_difference_and_touches_nothing(t
 def test_bad_seed_lists_and_thread_counts_exit_2(tmp_path, capsys, argv, named):
     code, err = _run(["--quick", "--out", tmp_path / "study", "--no-progress", *argv], capsys)
     assert code == 2 and named in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("argv, named", [(["--threads", "0"], "--threads"), (["--repeat", "-1"], "--repeat"),
+                                         (["--reference", "no-such-commit"], "--reference no-such-commit")])
+def test_the_study_step_benchmark_refuses_bad_arguments_before_it_builds_anything(argv, named):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[2] / "scripts" / "bench_study_step.py"
+    before = subprocess.run(["git", "-C", str(script.parents[1]), "worktree", "list"], capture_output=True, text=True).stdout
+    run = subprocess.run([sys.executable, str(script), *argv], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 2 and named in run.stderr and "Traceback" not in run.stderr
+    after = subprocess.run(["git", "-C", str(script.parents[1]), "worktree", "list"], capture_output=True, text=True).stdout
+    assert after == before  # no reference worktree left behind
