@@ -23,6 +23,7 @@ from navsim_wajepa.cli import COMMANDS
 WRITES_NO_FILE = {
     "hugsim-stats": "prints its tables to stdout (--format md|csv|json)",
     "navsim-searchpath": "prints one override to stdout",
+    "check-data": "prints its summary to stdout and reads the tree only",
 }
 # options and positionals whose value is a path the command writes
 OUT_LIKE = re.compile(r"(?<![\w-])(--out|--json|out)(?![\w-])")
@@ -84,9 +85,14 @@ def _pretrain(tmp: Path):
     return ["--config-name", "pretrain_tiny", "--resume", str(ckpt), "data.root=/nonexistent", f"output_dir={ckpt}"], ckpt
 
 
+def _doctor(tmp: Path):  # no input files: --json at a pickle it must not replace
+    other = _pickle(tmp / "log.pkl")
+    return ["--json", str(other)], other
+
+
 ROWS: Dict[str, Row] = {
     "stats": _stats, "action-stats": _action_stats, "profile": _profile, "make-world": _make_world,
-    "score": _score, "demo": _demo, "study": _study, "pretrain": _pretrain,
+    "score": _score, "demo": _demo, "study": _study, "pretrain": _pretrain, "doctor": _doctor,
 }
 
 
