@@ -93,7 +93,8 @@ def run_demo(out_dir: Path, settings: DemoSettings, seed: int = 0, progress: boo
     started = time.time()
     study = settings.study_settings(seed)
     # A rerun with the same settings reads the cells it already measured back; other settings are refused.
-    runner = StudyRunner(out_dir, study, progress, resume=True)
+    # One torch thread per cell, as many cells at once as there are threads (the study's --jobs default).
+    runner = StudyRunner(out_dir, study, progress, resume=True, jobs=torch.get_num_threads())
     results = runner.run()
 
     # Temporal representation metrics: the flow Stage 1 of WA-JEPA against the regression ablation.

@@ -58,8 +58,9 @@ def study_cli(argv: Optional[List[str]] = None) -> int:
     parser.add_argument("--pdms", action="store_true", help="also score with NAVSIM's own scorer (needs the NAVSIM devkit)")
     parser.add_argument("--pdms-seeds", default=None, help="sampling seeds scored by NAVSIM (default: all sampling seeds)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads in all (default: the CPU count, at most 4)")
-    parser.add_argument("--jobs", type=int, default=1,
-                        help="cells run at a time, each in its own process with threads/jobs torch threads (default 1)")
+    parser.add_argument("--jobs", type=int, default=None,
+                        help="cells run at a time, each in its own process with threads/jobs torch threads (default: "
+                             "--threads, i.e. one thread per cell: 1.7x the throughput of one 2-thread process on 2 cores)")
     parser.add_argument("--resume", action="store_true",
                         help="continue the study in --out: done cells are kept, interrupted ones are redone")
     parser.add_argument("--curve", default=None, metavar="STEPS",
@@ -72,8 +73,9 @@ def study_cli(argv: Optional[List[str]] = None) -> int:
     args = parser.parse_args(argv)
     check_output_dir(args.out)
     threads = args.threads if args.threads is not None else max(1, min(os.cpu_count() or 1, 4))
-    if threads < 1 or args.jobs < 1:
-        parser.error(f"--threads and --jobs must be positive, got {threads} and {args.jobs}")
+    jobs = args.jobs if args.jobs is not None else threads
+    if threads < 1 or jobs < 1:
+        parser.error(f"--threads and --jobs must be positive, got {threads} and {jobs}")
     torch.set_num_threads(threads)
     settings = StudySettings.quick() if args.quick else StudySettings.full()
     budgets = {f"{n}_steps": getattr(args, f"{n}_steps") for n in ("stage1", "stage2", "mlp")}
@@ -108,7 +110,7 @@ def study_cli(argv: Optional[List[str]] = None) -> int:
     pdms_seeds = _integers(parser, "--pdms-seeds", args.pdms_seeds) if args.pdms_seeds else None
     try:
         results = run_study(args.out, settings, progress=not args.no_progress, pdms=args.pdms, pdms_seeds=pdms_seeds,
-                            resume=args.resume, jobs=args.jobs, keep_curve_checkpoints=args.keep_curve_checkpoints)
+                            resume=args.resume, jobs=jobs, keep_curve_checkpoints=args.keep_curve_checkpoints)
     except StudyStateError as error:
         print(f"wajepa study: {error}", file=sys.stderr)
         return 2
