@@ -3,27 +3,16 @@ world and on the hand-written OpenScene fixture, with each kind of damage named.
 
 from __future__ import annotations
 
-import os
 import pickle
 import re
 import shutil
-from pathlib import Path
 
 import pytest
+from _malicious_pickle import REFUSED, RunsACommand
 from _openscene_fixture import write_openscene_tree
 
 from navsim_wajepa.cli import main
 from navsim_wajepa.data.check import check_data_cli
-
-REFUSED = f"{os.system.__module__}.system"
-
-
-class RunsACommand:
-    def __init__(self, marker: Path):
-        self.marker = marker
-
-    def __reduce__(self):
-        return os.system, (f"touch {self.marker}",)
 
 
 def run(capsys, *argv, progress: bool = False) -> tuple:

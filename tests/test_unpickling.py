@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from _malicious_pickle import RunsACommand
 
 from navsim_wajepa.fileio import (
     DATA_CLASSES,
@@ -34,16 +35,6 @@ from navsim_wajepa.fileio import (
 )
 
 PACKAGE = Path(__file__).resolve().parents[1] / "navsim_wajepa"
-
-
-class RunsACommand:
-    """Unpickling this runs ``touch <marker>`` through ``os.system`` (what a tampered log does)."""
-
-    def __init__(self, marker: Path):
-        self.marker = marker
-
-    def __reduce__(self):
-        return os.system, (f"touch {self.marker}",)
 
 
 def malicious_bytes(marker: Path, protocol: int = pickle.HIGHEST_PROTOCOL) -> bytes:

@@ -15,19 +15,10 @@ from typing import Callable, Tuple
 
 import numpy as np
 import pytest
+from _malicious_pickle import REFUSED, RunsACommand
 from _openscene_fixture import write_openscene_tree  # tests/ is on the path through tests/conftest.py
 
 from navsim_wajepa.fileio import UnsafePickleError
-
-REFUSED = f"{os.system.__module__}.system"
-
-
-class RunsACommand:
-    def __init__(self, marker: Path):
-        self.marker = marker
-
-    def __reduce__(self):
-        return os.system, (f"touch {self.marker}",)
 
 
 def _evil(marker: Path, wrapped=None) -> bytes:
