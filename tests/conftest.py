@@ -1,29 +1,14 @@
-"""Shared fixtures: the tiny agent configuration every test builds on.
-
-The tiny preset has one definition, ``agent_configs/agent/wa_jepa_agent_tiny.yaml``
-(read by ``navsim_wajepa.agent.config.tiny_agent_config``). Tests shrink it further, once here,
-so that a training step takes milliseconds: 32x64 images, a predictor of width 32, a short
-warm-up and fast learning rates.
-"""
+"""Shared fixtures: the tiny agent configuration every test builds on (defined in ``_tiny_config.py``) and
+the ``--quick`` study world."""
 
 from __future__ import annotations
 
-from typing import Any, Callable, Dict
+from typing import Callable
 
 import pytest
+from _tiny_config import tiny_test_config
 
-from navsim_wajepa.agent.config import WAJEPAAgentConfig, tiny_agent_config
-
-TEST_SIZE: Dict[str, Any] = dict(
-    image_size=(32, 64), predictor_width=32, warmup_steps=2, total_steps=50,
-    lr_encoder=1e-3, lr_scene_projector=1e-3, lr_predictor=1e-3,
-)
-
-
-def tiny_test_config(**overrides: Any) -> WAJEPAAgentConfig:
-    """The tiny preset at test size, with ``overrides`` on top (``from conftest import tiny_test_config``
-    where a module-level helper needs it)."""
-    return tiny_agent_config(**{**TEST_SIZE, **overrides})
+from navsim_wajepa.agent.config import WAJEPAAgentConfig
 
 
 @pytest.fixture(scope="session")

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 from _openscene_fixture import write_openscene_tree
-from conftest import tiny_test_config
+from _tiny_config import tiny_test_config
 from torch.utils.data import DataLoader
 
 from navsim_wajepa.agent.agent import WAJEPAAgent

@@ -10,7 +10,7 @@ import pickle
 import pytest
 import torch
 from _openscene_fixture import write_openscene_tree
-from conftest import tiny_test_config
+from _tiny_config import tiny_test_config
 
 from navsim_wajepa.agent import cache_fingerprint
 from navsim_wajepa.agent.agent import WAJEPAAgent

@@ -9,7 +9,7 @@ import logging
 
 import pytest
 import torch
-from conftest import tiny_test_config
+from _tiny_config import tiny_test_config
 
 from navsim_wajepa.agent.agent import WAJEPAAgent, load_stage1_into
 from navsim_wajepa.data.camera_list import CAMERAS_KEY
