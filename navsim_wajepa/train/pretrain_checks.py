@@ -11,6 +11,7 @@ import shutil
 from pathlib import Path
 from typing import Any, Dict, List, Optional
 
+from ..data.camera_list import resolve_cameras
 from ..fileio import UsageError
 
 
@@ -56,8 +57,10 @@ def validate_pretrain_config(cfg: Dict[str, Any]) -> None:
         raise PretrainConfigError(f"data.image_size={size!r}: expected two positive integers [height, width], "
                                   "e.g. data.image_size=[256,512]")
     cameras = cfg.get("data", {}).get("cameras")
-    if not (isinstance(cameras, (list, tuple)) and cameras and all(isinstance(c, str) for c in cameras)):
-        raise PretrainConfigError(f"data.cameras={cameras!r}: expected a non-empty list of camera names")
+    try:  # null is the one default camera list (vehicle.MODEL_CAMERA_ORDER)
+        resolve_cameras(cameras, "data.cameras")
+    except (TypeError, ValueError) as error:
+        raise PretrainConfigError(f"data.cameras={cameras!r}: {error}") from None
 
 
 def check_output_dir_unused(out_dir: Path, resume: bool, overwrite: bool) -> List[str]:

@@ -21,7 +21,14 @@ from test_stats import write_one_stage_csv
 from navsim_wajepa.closed_loop.hugsim_stats import METRICS, HugsimStatsError, read_episodes
 from navsim_wajepa.data.cameras import load_camera_image
 from navsim_wajepa.devkit.scene_loading import OpenSceneError, load_log
-from navsim_wajepa.fileio import CameraImageError, encode_jpeg, write_portable_pickle
+from navsim_wajepa.fileio import (
+    AllowedClassMissingError,
+    CameraImageError,
+    UnreadablePickleError,
+    UnsafePickleError,
+    encode_jpeg,
+    write_portable_pickle,
+)
 from navsim_wajepa.model.checkpoint import CheckpointError, load_lightning_state
 from navsim_wajepa.scoring.score_csv import ScoreCSVError, read_score_csv
 
@@ -151,7 +158,8 @@ def _corrupt_bytes(data: bytes, corruption) -> bytes:
 @given(corruption=BYTE_CORRUPTIONS)
 def test_a_corrupted_binary_file_is_read_or_named(tmp_path, kind, corruption):
     valid, read, error_type = {
-        "log": (VALID_LOG, load_log, OpenSceneError),
+        # a flipped byte may turn a numpy name into one off the allow-list: refused by the unpickler, file named
+        "log": (VALID_LOG, load_log, (OpenSceneError, UnsafePickleError, UnreadablePickleError, AllowedClassMissingError)),
         "jpeg": (VALID_JPEG, lambda p: load_camera_image(p, (32, 64)), CameraImageError),
         "checkpoint": (VALID_CKPT, lambda p: load_lightning_state(str(p), "model."), CheckpointError),
     }[kind]
