@@ -172,7 +172,8 @@ def test_results_json_of_a_resumed_study_equals_an_uninterrupted_one_apart_from_
     for group in ("all", "vision", "free"):
         for metric, value in point["groups"][group].items():
             if value is not None:
-                assert again[group][metric] == pytest.approx(value, abs=1e-9), (group, metric)
+                # float32 sums may differ in their last bits with the thread count of this process
+                assert again[group][metric] == pytest.approx(value, rel=1e-6, abs=1e-9), (group, metric)
     assert record["curve"][-1]["groups"] != point["groups"]  # the curve moved between its two points
 
 
