@@ -29,6 +29,7 @@ import argparse
 import json
 import os
 import shutil
+import signal
 import statistics
 import subprocess
 import sys
@@ -241,6 +242,8 @@ def main(argv=None) -> int:
         parser.error(f"--reference {args.reference}: not a commit of {REPO} (a clone needs its history: git fetch --unshallow)")
     tmp = Path(tempfile.mkdtemp(prefix="bench_study_step_"))
     reference = tmp / "reference"
+    # SIGTERM (a session's end, a scheduler) unwinds like Ctrl-C, so the reference worktree is always removed
+    signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
     try:
         subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(reference), args.reference],
                        check=True, capture_output=True)

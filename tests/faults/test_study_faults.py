@@ -103,3 +103,29 @@ def test_the_study_step_benchmark_refuses_bad_arguments_before_it_builds_anythin
     assert run.returncode == 2 and named in run.stderr and "Traceback" not in run.stderr
     after = subprocess.run(["git", "-C", str(script.parents[1]), "worktree", "list"], capture_output=True, text=True).stdout
     assert after == before  # no reference worktree left behind
+
+
+def test_a_study_step_benchmark_stopped_by_sigterm_removes_its_reference_worktree(tmp_path):
+    """Interruption row of the benchmark: killed (SIGTERM) while it builds its world, it leaves no git
+    worktree of the reference commit behind."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[2]
+
+    def worktrees():
+        return subprocess.run(["git", "-C", str(repo), "worktree", "list"], capture_output=True, text=True).stdout
+
+    before = worktrees()
+    bench = subprocess.Popen([sys.executable, str(repo / "scripts" / "bench_study_step.py"), "--repeat", "1"],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while "bench_study_step_" not in worktrees() and bench.poll() is None and time.time() < deadline:
+        time.sleep(0.2)
+    assert "bench_study_step_" in worktrees(), "the benchmark never created its reference worktree"
+    bench.send_signal(signal.SIGTERM)
+    assert bench.wait(timeout=60) == 128 + signal.SIGTERM
+    assert worktrees() == before
