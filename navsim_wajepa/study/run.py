@@ -245,6 +245,7 @@ class StudyRunner:
         self.stage1: Dict[str, Dict[str, Any]] = {}  # "<name>/seed_<k>" -> checkpoint and losses of that Stage 1
         self.curves: Dict[str, List[List[Dict[str, Any]]]] = {}  # planner -> per training seed: curve points
         self.probes: Dict[str, List[Dict[str, Optional[float]]]] = {}  # feature source -> per training seed: scores
+        self._probe_cameras: Optional[tuple] = None  # (train, held-out) camera clips of the probe
 
     def _stamp(self, name: str, since: float) -> float:
         self.timings[name] = round(self.timings.get(name, 0.0) + time.time() - since, 1)
@@ -304,22 +305,19 @@ class StudyRunner:
         """Compute ``cell`` from scratch and record it (its Stage-1 cell must be done)."""
         started = time.time()
         folder = self.store.start(cell.name)
+        arrays = None
         if cell.kind == "probe":
-            self.store.finish(cell.name, {"kind": "probe", "source": cell.planner, "seed": cell.seed,
-                                          "scores": self._probe(cell), "wall_s": round(time.time() - started, 1)})
-            return
-        p, s = planner(cell.planner), self.settings
-        if cell.kind == "stage1":
-            result = run_stage1(self.root, folder, s, p.stage1 or {}, cell.seed)
-            self.store.finish(cell.name, {"kind": "stage1", "seed": cell.seed, "checkpoint": result["checkpoint"],
-                                          "losses": result["losses"], "wall_s": round(time.time() - started, 1)})
-            return
-        checkpoint = self.store.read(cell.stage1)["checkpoint"] if cell.stage1 else None
-        preds, curve, losses = self._train_and_predict(p, cell.seed, checkpoint, folder)
-        scene = per_scene_metrics(preds, self.data.ground_truth, self.data.boxes, self.data.polygons)
-        self.store.finish(cell.name, {"kind": "planner", "planner": p.key, "training_seed": cell.seed,
-                                      "groups": group_values(scene, self.masks), "curve": curve, "losses": losses,
-                                      "wall_s": round(time.time() - started, 1)}, {"predictions": preds})
+            record = {"kind": "probe", "source": cell.planner, "seed": cell.seed, "scores": self._probe(cell)}
+        elif cell.kind == "stage1":
+            result = run_stage1(self.root, folder, self.settings, planner(cell.planner).stage1 or {}, cell.seed)
+            record = {"kind": "stage1", "seed": cell.seed, "checkpoint": result["checkpoint"], "losses": result["losses"]}
+        else:
+            checkpoint = self.store.read(cell.stage1)["checkpoint"] if cell.stage1 else None
+            preds, curve, losses = self._train_and_predict(planner(cell.planner), cell.seed, checkpoint, folder)
+            record = {"kind": "planner", "planner": cell.planner, "training_seed": cell.seed,
+                      "groups": self._groups_of(preds), "curve": curve, "losses": losses}
+            arrays = {"predictions": preds}
+        self.store.finish(cell.name, {**record, "wall_s": round(time.time() - started, 1)}, arrays)
 
     def _probe(self, cell: Cell) -> Dict[str, Optional[float]]:
         """The frozen-feature probe of one encoder (``probe.py``): a Stage-1 checkpoint, or random weights."""
@@ -328,7 +326,7 @@ class StudyRunner:
             model = Stage1Module.load_model(self.store.read(cell.stage1)["checkpoint"])
         else:
             model = WAJEPAAgent(SAMPLING, agent_config(self.settings, planner("no_stage1"), self.stats, None)).model
-        if not hasattr(self, "_probe_cameras"):
+        if self._probe_cameras is None:  # read once, for the first probe cell of this process
             self._probe_cameras = (self.data.stacked(self.data.train_set, ("cameras",))["cameras"],
                                    self.data.stacked(self.data.test_set, ("cameras",))["cameras"])
         train_cameras, test_cameras = self._probe_cameras
@@ -348,15 +346,15 @@ class StudyRunner:
             def inputs(x):
                 return x["ego_state"] if p.mlp_inputs == "status" else torch.cat([x["ego_state"], x["history_actions"].flatten(1)], 1)
 
+            def predict(mlp) -> np.ndarray:
+                with torch.no_grad():
+                    return mlp(inputs(self.test_inputs)).numpy()[None].astype(np.float64)
+
             curve: List[Dict[str, Any]] = []
-
-            def point(step, mlp):
-                curve.append({"step": step, "groups": self._groups_of(mlp(inputs(self.test_inputs)).numpy()[None].astype(np.float64))})
-
             mlp = train_ego_mlp(inputs(self.train_inputs), self.train_inputs["trajectory"], steps=s.mlp_steps, hidden=512,
-                                seed=seed, batch_size=s.mlp_batch_size, at_steps=s.mlp_curve, on_step=point)
-            with torch.no_grad():
-                return mlp(inputs(self.test_inputs)).numpy()[None].astype(np.float64), curve, []
+                                seed=seed, batch_size=s.mlp_batch_size, at_steps=s.mlp_curve,
+                                on_step=lambda step, m: curve.append({"step": step, "groups": self._groups_of(predict(m))}))
+            return predict(mlp), curve, []
         pl.seed_everything(seed, workers=True)  # the agent's initial weights depend on this cell's seed alone
         agent = WAJEPAAgent(SAMPLING, agent_config(s, p, self.stats, stage1_checkpoint))
         recorder = LossRecorder()
