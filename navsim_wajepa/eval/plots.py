@@ -148,7 +148,8 @@ def plot_group_bars(path: Path, summary: Dict[str, Dict[str, Dict[str, Optional[
 
 
 def plot_learning_curves(path: Path, curves: Dict[str, Dict], panels: Sequence[str],
-                         constants: Optional[Dict[str, Dict[str, float]]] = None, ylabel: str = "ADE [m]") -> Path:
+                         constants: Optional[Dict[str, Dict[str, float]]] = None, ylabel: str = "ADE [m]",
+                         title: str = "{group} scenes (held-out logs)") -> Path:
     """Held-out metric against training samples, one panel per scene group: per planner the mean over
     training seeds with its 95% t-interval as a band (``curves[label] = {"samples": [...], "groups":
     {group: [seed statistics or None per point]}}``); ``constants[label][group]``: a horizontal line
@@ -175,7 +176,7 @@ def plot_learning_curves(path: Path, curves: Dict[str, Dict], panels: Sequence[s
         ax.xaxis.set_minor_formatter(plt.NullFormatter())  # label the decades only
         ax.set_xlabel("training samples")
         ax.set_ylabel(ylabel)
-        ax.set_title(f"{group} scenes (held-out logs)")
+        ax.set_title(title.format(group=group))
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=7)
     fig.suptitle("Learning curves: held-out metric against training samples (bands: 95% t-interval over training seeds)")

@@ -9,6 +9,11 @@ curve points (``converged``).
 A curve point is measured by the same sampler as the final evaluation (``sample``), with the curve's
 sampling seeds, in eval mode; the global RNG state is saved and restored around it, so training with
 curve points follows exactly the trajectory it follows without them.
+
+Stage 1 has its own curve (``--stage1-curve``, ``Stage1CurveRecorder``): the Stage-1 loss on a fixed set
+of held-out clips, with the same masks, flow times and noise at every point (a generator seeded per
+batch), so two points differ only by the weights. ``budget_step`` applies the budget rule of
+``docs/study.md`` to a set of curves.
 """
 
 from __future__ import annotations
@@ -61,6 +66,62 @@ def measure_without_side_effects(evaluate: Evaluate, model: torch.nn.Module) -> 
         model.train(was_training)
 
 
+class Stage1CurveRecorder(pl.Callback):
+    """The Stage-1 loss on held-out clips (``heldout_stage1_loss``) at the given optimiser steps of a
+    ``wajepa pretrain`` fit (after that step's EMA update of the target encoder)."""
+
+    def __init__(self, steps: Sequence[int], clips: torch.Tensor, seed: int, batch_size: int = 32):
+        self.steps = sorted({int(s) for s in steps})
+        self.clips, self.seed, self.batch_size = clips, int(seed), int(batch_size)
+        self.points: List[Dict[str, Any]] = []
+
+    def on_train_batch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule, outputs: Any, batch: Any,
+                           batch_idx: int) -> None:
+        step = int(trainer.global_step)
+        if step not in self.steps or any(p["step"] == step for p in self.points):
+            return
+        model = pl_module.model
+        loss = measure_without_side_effects(
+            lambda m: heldout_stage1_loss(m, self.clips, self.seed, self.batch_size), model)
+        self.points.append({"step": step, "loss": loss})
+
+
+def heldout_stage1_loss(model: torch.nn.Module, clips: torch.Tensor, seed: int, batch_size: int = 32) -> float:
+    """L_Stage1 (``WAJEPA.stage1_loss``) averaged over ``clips`` (uint8 ``[N, C, H+K, 3, h, w]``), without
+    gradients; batch ``i`` draws its masks, flow times and noise from a generator seeded by (seed, i), so
+    the same clips give the same draws at every curve point."""
+    h = model.cfg.history_frames
+    device = next(model.parameters()).device
+    total, count = 0.0, 0
+    with torch.no_grad():
+        for i, start in enumerate(range(0, clips.shape[0], batch_size)):
+            batch = clips[start:start + batch_size].to(device)
+            g = torch.Generator(device=device)
+            g.manual_seed(seed * 7919 + i)
+            loss, _ = model.stage1_loss(batch[:, :, :h], batch[:, :, h:], generator=g)
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"held-out Stage-1 loss of batch {i} is {float(loss)}: the weights have diverged")
+            total += float(loss) * batch.shape[0]
+            count += batch.shape[0]
+    return total / max(1, count)
+
+
+def budget_step(runs: Sequence[Sequence[Mapping[str, Any]]], value: Callable[[Mapping[str, Any]], Optional[float]],
+                tolerance: float = CONVERGED_CHANGE) -> Optional[int]:
+    """The budget rule: the smallest curve step at which every run (training seed) has converged, i.e.
+    ``value`` changed by at most ``tolerance`` (relative) from that run's previous curve point; None when
+    no step of the curves qualifies (a budget is then not found, and says so)."""
+    changes: Dict[int, List[bool]] = {}
+    for points in runs:
+        ordered = sorted((p["step"], value(p)) for p in points if value(p) is not None)
+        for (_, before), (step, after) in zip(ordered, ordered[1:]):
+            changes.setdefault(step, []).append(abs(after - before) <= tolerance * abs(before))
+    for step in sorted(changes):
+        if len(changes[step]) == len(runs) and all(changes[step]):
+            return step
+    return None
+
+
 def curve_steps(text: str, option: str = "--curve") -> tuple:
     """``"250,500,1000"`` -> (250, 500, 1000): positive, strictly increasing optimiser steps."""
     try:
@@ -95,8 +156,23 @@ def curve_summary(runs: Sequence[Sequence[Mapping[str, Any]]], samples_per_step:
             rows.append(None if not values else asdict(seed_statistics(values)))
         out["groups"][group] = rows
     out["converged"] = [converged(points) for points in runs]
+    out["budget_step"] = budget_step(runs, lambda p: (p["groups"].get("all") or {}).get(metric))
     return out
 
 
-__all__ = ["CurveRecorder", "curve_steps", "converged", "curve_summary", "measure_without_side_effects",
-           "CONVERGED_CHANGE", "CURVE_GROUPS"]
+def stage1_curve_summary(runs: Sequence[Sequence[Mapping[str, Any]]], samples_per_step: int) -> Dict[str, Any]:
+    """Per Stage-1 curve step, over the training seeds' runs: samples seen and the held-out loss's seed
+    statistics (in ``curve_summary``'s shape, one group ``held-out``), each run's convergence and the
+    budget step (``budget_step``)."""
+    steps = sorted({p["step"] for points in runs for p in points})
+    rows = []
+    for step in steps:
+        values = [p["loss"] for points in runs for p in points if p["step"] == step]
+        rows.append(asdict(seed_statistics(values)) if values else None)
+    flat = [[{"step": p["step"], "groups": {"all": {"ade": p["loss"]}}} for p in points] for points in runs]
+    return {"steps": steps, "samples": [s * samples_per_step for s in steps], "groups": {"held-out": rows},
+            "converged": [converged(points) for points in flat], "budget_step": budget_step(runs, lambda p: p["loss"])}
+
+
+__all__ = ["CurveRecorder", "Stage1CurveRecorder", "curve_steps", "converged", "curve_summary", "stage1_curve_summary",
+           "budget_step", "heldout_stage1_loss", "measure_without_side_effects", "CONVERGED_CHANGE", "CURVE_GROUPS"]

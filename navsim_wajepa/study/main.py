@@ -21,12 +21,13 @@ from .run import StudyRunner
 
 def run_study(out_dir: Path, settings: StudySettings, progress: bool = True, pdms: bool = False,
               pdms_seeds: Optional[Sequence[int]] = None, resume: bool = False, jobs: int = 1,
-              keep_curve_checkpoints: bool = False) -> Dict[str, Any]:
-    """The whole study; writes its outputs into ``out_dir`` and returns the results dict."""
+              keep_curve_checkpoints: bool = False, stage1_only: bool = False) -> Dict[str, Any]:
+    """The whole study (``stage1_only``: its Stage-1 cells alone); writes its outputs into ``out_dir`` and
+    returns the results dict."""
     from . import report
 
     runner = StudyRunner(out_dir, settings, progress, resume=resume, jobs=jobs, keep_curve_checkpoints=keep_curve_checkpoints)
-    results = runner.run()
+    results = runner.run(kinds=("stage1",) if stage1_only else None)
     if pdms:
         from .pdms import score_planners
 
@@ -66,6 +67,10 @@ def study_cli(argv: Optional[List[str]] = None) -> int:
     parser.add_argument("--curve", default=None, metavar="STEPS",
                         help="learning curve: held-out metrics at these Stage-2 steps, e.g. 250,500,1000,2000")
     parser.add_argument("--mlp-curve", default=None, metavar="STEPS", help="the MLPs' curve steps (default: --curve's)")
+    parser.add_argument("--stage1-curve", default=None, metavar="STEPS",
+                        help="Stage-1 curve: the Stage-1 loss on held-out clips at these Stage-1 steps")
+    parser.add_argument("--stage1-only", action="store_true",
+                        help="run the Stage-1 cells alone (with --stage1-curve: the run that sets the Stage-1 budget)")
     parser.add_argument("--keep-curve-checkpoints", action="store_true", help="save a checkpoint at every curve point")
     for name in ("stage1", "stage2", "mlp"):
         parser.add_argument(f"--{name}-steps", type=int, default=None, help=f"{name} training budget in optimiser steps")
@@ -85,6 +90,8 @@ def study_cli(argv: Optional[List[str]] = None) -> int:
         curves = {}
         if args.curve:
             curves["curve"] = curve_steps(args.curve)
+        if args.stage1_curve:
+            curves["stage1_curve"] = curve_steps(args.stage1_curve, "--stage1-curve")
         mlp_text = args.mlp_curve or args.curve
         if mlp_text:
             mlp_budget = budgets["mlp_steps"] or settings.mlp_steps
@@ -102,6 +109,9 @@ def study_cli(argv: Optional[List[str]] = None) -> int:
     settings = settings.with_overrides(planners=keys)
     if args.training_seeds:
         settings = settings.with_overrides(training_seeds=_integers(parser, "--training-seeds", args.training_seeds))
+    if args.stage1_only and (args.pdms or not any(planner(k).stage1 is not None for k in keys)):
+        parser.error("--stage1-only: runs no planner, so no --pdms; and needs a planner with a Stage 1 in --planners "
+                     "(e.g. --planners wajepa)")
     if args.pdms:
         from ..devkit import HAVE_NAVSIM
 
@@ -110,7 +120,8 @@ def study_cli(argv: Optional[List[str]] = None) -> int:
     pdms_seeds = _integers(parser, "--pdms-seeds", args.pdms_seeds) if args.pdms_seeds else None
     try:
         results = run_study(args.out, settings, progress=not args.no_progress, pdms=args.pdms, pdms_seeds=pdms_seeds,
-                            resume=args.resume, jobs=jobs, keep_curve_checkpoints=args.keep_curve_checkpoints)
+                            resume=args.resume, jobs=jobs, keep_curve_checkpoints=args.keep_curve_checkpoints,
+                            stage1_only=args.stage1_only)
     except StudyStateError as error:
         print(f"wajepa study: {error}", file=sys.stderr)
         return 2

@@ -91,6 +91,10 @@ class StudySettings:
     curve: Tuple[int, ...] = ()
     mlp_curve: Tuple[int, ...] = ()
     curve_seeds: Tuple[int, ...] = (0,)
+    # the Stage-1 curve (``--stage1-curve``): the Stage-1 loss on held-out clips at these Stage-1 steps,
+    # on at most ``stage1_curve_clips`` clips spread evenly over the held-out logs
+    stage1_curve: Tuple[int, ...] = ()
+    stage1_curve_clips: int = 256
     # the frozen-feature probe (``probe.py``): its optimiser steps; 0 turns it off
     probe_steps: int = 400
     planners: Tuple[str, ...] = PLANNER_KEYS
@@ -116,7 +120,8 @@ class StudySettings:
         return replace(self, **kwargs)
 
     def __post_init__(self) -> None:
-        for name, steps, budget in (("curve", self.curve, self.stage2_steps), ("mlp_curve", self.mlp_curve, self.mlp_steps)):
+        for name, steps, budget in (("curve", self.curve, self.stage2_steps), ("mlp_curve", self.mlp_curve, self.mlp_steps),
+                                    ("stage1_curve", self.stage1_curve, self.stage1_steps)):
             beyond = [s for s in steps if s > budget]
             if beyond:
                 option = "--" + name.replace("_", "-")

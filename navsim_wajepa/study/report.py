@@ -63,6 +63,10 @@ def results_table(results: Mapping[str, Any]) -> str:
                      f"{interval_cell(planner['summary']['all']['drivable_area_violation_rate'], 3)} |")
     if results.get("curves"):
         lines += ["", *curves_table(results)]
+    if results.get("stage1_curves"):
+        lines += ["", *stage1_curves_table(results)]
+    if results.get("budget_rule"):
+        lines += ["", *budget_rule_lines(results["budget_rule"])]
     if results.get("probe", {}).get("sources"):
         lines += ["", *probe_table(results["probe"])]
     if results.get("pdms"):
@@ -91,6 +95,33 @@ def curves_table(results: Mapping[str, Any], group: str = "all") -> List[str]:
                  for step, samples, row in zip(curve["steps"], curve["samples"], curve["groups"][group])]
         verdicts = ", ".join({True: "yes", False: "no", None: "n/a"}[c] for c in curve["converged"])
         lines.append(f"- {label}: " + "; ".join(cells) + f". Converged (per training seed): {verdicts}")
+    return lines
+
+
+def stage1_curves_table(results: Mapping[str, Any]) -> List[str]:
+    """The held-out Stage-1 loss at every Stage-1 curve point, per Stage-1 variant."""
+    from .curves import CONVERGED_CHANGE
+
+    lines = [f"Stage-1 curves: the Stage-1 loss on {results['settings']['stage1_curve_clips']} held-out clips at most "
+             f"(the same masks, flow times and noise at every point); converged: changed by less than "
+             f"{CONVERGED_CHANGE:.0%} between the last two points.", ""]
+    for variant, curve in results["stage1_curves"].items():
+        cells = [f"{step} steps ({samples} samples): {interval_cell(row, 4)}"
+                 for step, samples, row in zip(curve["steps"], curve["samples"], curve["groups"]["held-out"])]
+        verdicts = ", ".join({True: "yes", False: "no", None: "n/a"}[c] for c in curve["converged"])
+        lines.append(f"- Stage 1 `{variant}`: " + "; ".join(cells) + f". Converged (per training seed): {verdicts}")
+    return lines
+
+
+def budget_rule_lines(rule: Mapping[str, Optional[int]]) -> List[str]:
+    """What docs/study.md's budget rule reads off these curves (``StudyRunner._budget_rule``)."""
+    sources = {"stage1_steps": "Stage 1, from the paper recipe's held-out Stage-1 loss",
+               "stage2_steps": "Stage 2, from WA-JEPA blind's held-out ADE",
+               "mlp_steps": "the MLPs, from both MLPs' held-out ADE"}
+    lines = ["Budget rule (docs/study.md): the smallest curve step at which every training seed has converged:", ""]
+    for key, step in rule.items():
+        found = f"**{step} steps**" if step is not None else "**not found** (no curve step converged for every seed)"
+        lines.append(f"- {sources.get(key, key)}: {found}")
     return lines
 
 
@@ -130,6 +161,8 @@ def write_plots(out_dir: Path, results: Mapping[str, Any], runner) -> Dict[str, 
     groups = [g for g in group_names() if results["world"]["test_scenes_per_group"].get(g, 0) > 0]
     paths = {}
     for metric, name in (("ade", "situation_ade.png"), ("collision_rate", "situation_collisions.png")):
+        if not keys:
+            break  # a Stage-1-only run
         summary = {results["planners"][k]["label"]: results["planners"][k]["summary"] for k in keys}
         paths[metric] = str(plots.plot_group_bars(out_dir / name, summary, groups, metric, METRIC_LABELS[metric]))
     if results.get("curves"):
@@ -140,6 +173,10 @@ def write_plots(out_dir: Path, results: Mapping[str, Any], runner) -> Dict[str, 
             constants["constant velocity"] = {g: (cv[g]["ade"] or {}).get("mean") for g in ("vision", "free")}
         paths["learning_curves"] = str(plots.plot_learning_curves(out_dir / "learning_curves.png", curves, ("vision", "free"),
                                                                   constants))
+    if results.get("stage1_curves"):
+        curves = {f"Stage 1 {variant}": c for variant, c in results["stage1_curves"].items()}
+        paths["stage1_curves"] = str(plots.plot_learning_curves(out_dir / "stage1_curves.png", curves, ("held-out",),
+                                                                ylabel="Stage-1 loss", title="{group} clips"))
     first = runner.settings.training_seeds[0]
     examples = {key: preds[first] for key, preds in runner.predictions.items() if first in preds}
     if "wajepa" in examples:

@@ -46,7 +46,7 @@ from ..fileio import OutputPathError, atomic_write_text
 from ..train.pretrain import Stage1Module, compose_config, run_pretrain
 from ..world.situations import situation_tags, vision_situations
 from .cells import CellStore, StudyStateError, settings_fingerprint
-from .curves import CurveRecorder, curve_summary
+from .curves import CurveRecorder, Stage1CurveRecorder, budget_step, curve_summary, stage1_curve_summary
 from .metrics import goal_checks, group_masks, group_values, over_training_seeds, per_scene_metrics
 from .probe import probe_features, probe_goal, probe_summary
 from .protocol import Planner, StudySettings, planner
@@ -163,7 +163,27 @@ def run_stage1(root: Path, out: Path, settings: StudySettings, overrides: Dict[s
            f"model.ema_momentum_start={a['ema_momentum_start']}", f"model.ema_momentum_end={a['ema_momentum_end']}"]
     cli += [f"optim.{k}={v}" for k, v in settings.stage1_optim.items()]
     cli += [f"model.{k}={json.dumps(v) if isinstance(v, bool) else v}" for k, v in overrides.items()]
-    return run_pretrain(compose_config(cli, "pretrain_tiny"))
+    cfg = compose_config(cli, "pretrain_tiny")
+    if not settings.stage1_curve:
+        return {**run_pretrain(cfg), "curve": []}
+    recorder = Stage1CurveRecorder(settings.stage1_curve, heldout_clips(root, cfg, settings.stage1_curve_clips), seed)
+    return {**run_pretrain(cfg, extra_callbacks=[recorder]), "curve": recorder.points}
+
+
+def heldout_clips(root: Path, cfg, limit: int) -> torch.Tensor:
+    """At most ``limit`` Stage-1 clips of the held-out split (uint8 ``[N, C, H+K, 3, h, w]``), spread
+    evenly over its windows (neighbouring windows share all but one frame), in memory."""
+    from omegaconf import OmegaConf
+
+    from ..data.camera_list import resolve_cameras
+    from ..train.pretrain import clip_datasets
+
+    d = OmegaConf.to_container(cfg.data, resolve=True)
+    clips, _ = clip_datasets(str(root), TEST_SPLIT, list(resolve_cameras(d.get("cameras"), "data.cameras")),
+                             d["history_frames"], d["future_frames"], d["image_size"], d.get("frame_interval", 1),
+                             val_fraction=0)
+    picks = sorted({int(i) for i in np.linspace(0, len(clips) - 1, min(limit, len(clips))).round()})
+    return torch.stack([clips[i] for i in picks])
 
 
 def stage1_name(overrides: Dict[str, Any]) -> str:
@@ -276,11 +296,13 @@ class StudyRunner:
         self.masks = group_masks(self.data.test_tags)
         self._stamp("features", t)
 
-    def run(self) -> Dict[str, Any]:
+    def run(self, kinds: Optional[Sequence[str]] = None) -> Dict[str, Any]:
+        """Every cell of the study (``kinds``: only the cells of those kinds, e.g. ``("stage1",)`` for the
+        Stage-1 curve that sets the Stage-1 budget before any Stage-2 cell runs)."""
         started = time.time()
         done = set(self.check_state())
         self.prepare()
-        cells = study_cells(self.settings)
+        cells = [c for c in study_cells(self.settings) if kinds is None or c.kind in kinds]
         todo = [c for c in cells if c.name not in done]
         interrupted = [c.name for c in todo if self.store.was_started(c.name)]
         if done:
@@ -310,7 +332,8 @@ class StudyRunner:
             record = {"kind": "probe", "source": cell.planner, "seed": cell.seed, "scores": self._probe(cell)}
         elif cell.kind == "stage1":
             result = run_stage1(self.root, folder, self.settings, planner(cell.planner).stage1 or {}, cell.seed)
-            record = {"kind": "stage1", "seed": cell.seed, "checkpoint": result["checkpoint"], "losses": result["losses"]}
+            record = {"kind": "stage1", "seed": cell.seed, "checkpoint": result["checkpoint"], "losses": result["losses"],
+                      "curve": result["curve"]}
         else:
             checkpoint = self.store.read(cell.stage1)["checkpoint"] if cell.stage1 else None
             preds, curve, losses = self._train_and_predict(planner(cell.planner), cell.seed, checkpoint, folder)
@@ -370,7 +393,8 @@ class StudyRunner:
             self.probes.setdefault(cell.planner, []).append(record["scores"])
             return
         if cell.kind == "stage1":
-            self.stage1[cell.name[len("stage1_"):]] = {"checkpoint": record["checkpoint"], "losses": record["losses"]}
+            self.stage1[cell.name[len("stage1_"):]] = {"checkpoint": record["checkpoint"], "losses": record["losses"],
+                                                       "curve": record.get("curve") or []}
             return
         self.runs.setdefault(cell.planner, []).append({"training_seed": cell.seed, "groups": record["groups"]})
         self.predictions.setdefault(cell.planner, {})[cell.seed] = self.store.arrays(cell.name)["predictions"]
@@ -401,7 +425,34 @@ class StudyRunner:
             "timings_s": self.timings,
             "stage2_losses": self.stage2_losses,
             "stage1_losses": {name: result["losses"] for name, result in self.stage1.items()},
+            "stage1_curves": self._stage1_curves(),
+            "budget_rule": self._budget_rule(),
         }
+
+
+    def _budget_rule(self) -> Dict[str, Optional[int]]:
+        """docs/study.md's budget rule applied to this study's curves (``curves.budget_step``): the Stage-1
+        budget from the paper recipe's held-out Stage-1 loss, the Stage-2 budget from WA-JEPA blind's
+        held-out ADE, the MLP budget from both MLPs' held-out ADE; a key is absent without its curves."""
+        ade = lambda p: (p["groups"].get("all") or {}).get("ade")  # noqa: E731
+        rule: Dict[str, Optional[int]] = {}
+        paper = [r["curve"] for name, r in self.stage1.items() if name.split("/")[0] == "paper" and r["curve"]]
+        if paper:
+            rule["stage1_steps"] = budget_step(paper, lambda p: p["loss"])
+        if self.curves.get("blind"):
+            rule["stage2_steps"] = budget_step(self.curves["blind"], ade)
+        mlps = [k for k in ("ego_mlp", "ego_history_mlp") if self.curves.get(k)]
+        if mlps:
+            rule["mlp_steps"] = budget_step([points for k in mlps for points in self.curves[k]], ade)
+        return rule
+
+    def _stage1_curves(self) -> Dict[str, Any]:
+        """Per Stage-1 variant (``paper``, ``blind-True``, ...): its held-out loss curve over the training seeds."""
+        runs: Dict[str, List[List[Dict[str, Any]]]] = {}
+        for name, result in self.stage1.items():  # "<variant>/seed_<k>"
+            if result["curve"]:
+                runs.setdefault(name.split("/")[0], []).append(result["curve"])
+        return {variant: stage1_curve_summary(points, self.settings.batch_size) for variant, points in runs.items()}
 
 
 # ------------------------------------------------------------------------------------ parallel cells

@@ -18,7 +18,7 @@ import logging
 import os
 import sys
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Optional, Tuple
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import pytorch_lightning as pl
@@ -288,8 +288,9 @@ def compose_config(overrides: List[str], config_name: str = "pretrain") -> DictC
         return compose(config_name, overrides=overrides)
 
 
-def run_pretrain(cfg: DictConfig) -> Dict[str, Any]:
-    """Train Stage 1 from a composed config; returns the checkpoint path and the losses."""
+def run_pretrain(cfg: DictConfig, extra_callbacks: Sequence[pl.Callback] = ()) -> Dict[str, Any]:
+    """Train Stage 1 from a composed config (``extra_callbacks`` join the fit, e.g. the study's held-out
+    curve); returns the checkpoint path and the losses."""
     pl.seed_everything(int(cfg.seed), workers=True)
     data_cfg = OmegaConf.to_container(cfg.data, resolve=True)
     data_cfg["cameras"] = list(resolve_cameras(data_cfg.get("cameras"), "data.cameras"))
@@ -305,7 +306,7 @@ def run_pretrain(cfg: DictConfig) -> Dict[str, Any]:
     ema_cb = EMATargetCallback(model_cfg.ema_momentum_start, model_cfg.ema_momentum_end)
     trainer_kwargs = OmegaConf.to_container(cfg.trainer, resolve=True)
     trainer = pl.Trainer(
-        **trainer_kwargs, default_root_dir=str(out_dir), callbacks=[checkpoint_cb, ema_cb],
+        **trainer_kwargs, default_root_dir=str(out_dir), callbacks=[checkpoint_cb, ema_cb, *extra_callbacks],
         logger=_logger(out_dir), deterministic=False,
     )
     OmegaConf.save(cfg, out_dir / "config.yaml")
