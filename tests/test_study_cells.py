@@ -11,7 +11,8 @@ import torch
 
 from navsim_wajepa.eval.baselines import train_ego_mlp
 from navsim_wajepa.study.cells import ARRAYS, RECORD, CellStore, StudyStateError, settings_fingerprint
-from navsim_wajepa.study.curves import converged, curve_steps, curve_summary, measure_without_side_effects
+from navsim_wajepa.study.curves import (budget_step, converged, curve_steps, curve_summary, heldout_stage1_loss,
+                                        measure_without_side_effects)
 from navsim_wajepa.study.protocol import StudySettings
 from navsim_wajepa.study.run import study_cells
 
@@ -75,6 +76,38 @@ def test_curve_steps_and_the_convergence_rule():
     assert summary["groups"]["all"][1]["mean"] == pytest.approx(1.1) and summary["groups"]["all"][1]["n"] == 2
     with pytest.raises(ValueError, match="beyond the budget"):
         StudySettings.quick().with_overrides(curve=(30, 600))
+
+
+def test_the_budget_is_the_first_curve_step_at_which_every_training_seed_has_converged():
+    def points(*values):
+        return [{"step": 250 * 2 ** i, "v": v} for i, v in enumerate(values)]
+
+    value = lambda p: p["v"]  # noqa: E731
+    # seed 0 converges at 1000 (1% change), seed 1 only at 2000: the budget waits for the slower seed
+    assert budget_step([points(3.0, 2.0, 1.98, 1.97), points(3.0, 2.0, 1.5, 1.49)], value) == 2000
+    # a step where one seed moves by more than 2% again does not count, even after an earlier plateau
+    assert budget_step([points(2.0, 1.99, 1.5, 1.49), points(2.0, 1.99, 1.98, 1.97)], value) == 2000
+    assert budget_step([points(3.0, 2.0, 1.5), points(3.0, 2.9, 2.8)], value) is None  # never: no budget
+    assert budget_step([points(3.0, 2.0, 1.999)], value, tolerance=0.0) is None  # the tolerance is the rule's
+    with pytest.raises(ValueError, match="--stage1-curve"):
+        StudySettings.quick().with_overrides(stage1_curve=(10, 31))
+
+
+def test_the_stage1_curve_is_the_heldout_loss_of_that_steps_weights_and_leaves_training_unchanged(quick_world, tmp_path):
+    from navsim_wajepa.study.run import heldout_clips, run_stage1, stage1_config
+    from navsim_wajepa.train.pretrain import Stage1Module
+
+    plain = StudySettings.quick().with_overrides(stage1_steps=8, stage1_curve_clips=12)
+    curved = plain.with_overrides(stage1_curve=(4, 8))
+    a = run_stage1(quick_world, tmp_path / "plain", plain, {}, seed=1)
+    b = run_stage1(quick_world, tmp_path / "curved", curved, {}, seed=1)
+    assert a["losses"] == b["losses"] and len(b["losses"]) == 8  # measuring does not move training
+    assert a["curve"] == [] and [p["step"] for p in b["curve"]] == [4, 8]
+    clips = heldout_clips(quick_world, stage1_config(quick_world, tmp_path / "x", curved, {}, 1), 12)
+    assert clips.dtype == torch.uint8 and clips.shape[0] == 12
+    again = heldout_stage1_loss(Stage1Module.load_model(b["checkpoint"]), clips, seed=1)
+    assert again == pytest.approx(b["curve"][-1]["loss"], rel=1e-5)  # the last point is the saved weights' loss
+    assert b["curve"][0]["loss"] != b["curve"][1]["loss"]
 
 
 def test_curve_points_do_not_change_what_the_mlp_learns():

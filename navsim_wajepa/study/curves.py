@@ -108,18 +108,22 @@ def heldout_stage1_loss(model: torch.nn.Module, clips: torch.Tensor, seed: int, 
 
 def budget_step(runs: Sequence[Sequence[Mapping[str, Any]]], value: Callable[[Mapping[str, Any]], Optional[float]],
                 tolerance: float = CONVERGED_CHANGE) -> Optional[int]:
-    """The budget rule: the smallest curve step at which every run (training seed) has converged, i.e.
-    ``value`` changed by at most ``tolerance`` (relative) from that run's previous curve point; None when
-    no step of the curves qualifies (a budget is then not found, and says so)."""
-    changes: Dict[int, List[bool]] = {}
+    """The budget rule: the smallest curve step from which every run (training seed) stays converged, i.e.
+    ``value`` changes by at most ``tolerance`` (relative) from the previous curve point at that step and at
+    every later one (a plateau followed by a drop is not convergence); None when no step of the curves
+    qualifies (a budget is then not found, and says so)."""
+    qualifying = []
     for points in runs:
         ordered = sorted((p["step"], value(p)) for p in points if value(p) is not None)
-        for (_, before), (step, after) in zip(ordered, ordered[1:]):
-            changes.setdefault(step, []).append(abs(after - before) <= tolerance * abs(before))
-    for step in sorted(changes):
-        if len(changes[step]) == len(runs) and all(changes[step]):
-            return step
-    return None
+        steps = set()
+        for i in range(len(ordered) - 1, 0, -1):  # from the last step back, while every change stays small
+            (_, before), (step, after) = ordered[i - 1], ordered[i]
+            if abs(after - before) > tolerance * abs(before):
+                break
+            steps.add(step)
+        qualifying.append(steps)
+    common = set.intersection(*qualifying) if qualifying else set()
+    return min(common) if common else None
 
 
 def curve_steps(text: str, option: str = "--curve") -> tuple:

@@ -34,6 +34,7 @@ def run_study(out_dir: Path, settings: StudySettings, progress: bool = True, pdm
         t = time.time()
         results["pdms"] = score_planners(runner, seeds=pdms_seeds or settings.sampling_seeds)
         results["timings_s"]["pdms"] = round(time.time() - t, 1)
+        results["timings_s"]["total"] = round(results["timings_s"]["total"] + results["timings_s"]["pdms"], 1)
     results["plots"] = report.write_plots(Path(out_dir), results, runner)
     report.write_outputs(Path(out_dir), results)
     return results

@@ -14,6 +14,7 @@ table says which of NAVSIM's terms pull a planner down.
 
 from __future__ import annotations
 
+import logging
 import os
 from dataclasses import asdict
 from pathlib import Path
@@ -34,14 +35,20 @@ from .protocol import planner
 from .report import interval_cell
 from .run import TEST_SPLIT
 
+logger = logging.getLogger(__name__)
+
 PDMS_PLANNERS = ("cv", "ego_mlp", "ego_history_mlp", "wajepa", "blind")
 METRIC_CACHING_MODULE = "navsim.planning.script.run_metric_caching"
 
 
 def _environment(root: Path) -> None:
-    os.environ.setdefault("OPENSCENE_DATA_ROOT", str(root))
-    os.environ.setdefault("NUPLAN_MAPS_ROOT", str(root / "maps"))
-    os.environ.setdefault("NAVSIM_EXP_ROOT", str(root / "exp"))
+    """NAVSIM's data, maps and experiment roots for the scoring processes: the study's own world, always. (A
+    shell's ``OPENSCENE_DATA_ROOT`` or ``NUPLAN_MAPS_ROOT`` for real data would otherwise make NAVSIM score the
+    study's submissions against other logs and maps.)"""
+    for name, value in (("OPENSCENE_DATA_ROOT", root), ("NUPLAN_MAPS_ROOT", root / "maps"), ("NAVSIM_EXP_ROOT", root / "exp")):
+        if os.environ.get(name) not in (None, str(value)):
+            logger.info("PDMS of the study: %s=%s for NAVSIM (was %s)", name, value, os.environ[name])
+        os.environ[name] = str(value)
 
 
 def _common_overrides(root: Path, split_config: str, metric_cache: Path) -> List[str]:

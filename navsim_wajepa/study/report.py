@@ -41,6 +41,8 @@ def _table(results: Mapping[str, Any], groups, metric: str, decimals: int) -> Li
 def results_table(results: Mapping[str, Any]) -> str:
     s = results["settings"]
     w = results["world"]
+    if not results["planners"]:  # a Stage-1-only run: its curves and the budget they give
+        return "\n".join([*stage1_curves_table(results), "", *budget_rule_lines(results.get("budget_rule") or {})])
     lines = [
         f"Held-out logs of a `vision` world: {w['test_scenes']} scenes ({w['train_scenes']} training scenes); "
         f"open-loop metrics (not PDMS), mean over {len(s['sampling_seeds'])} sampling seeds, "
@@ -74,7 +76,8 @@ def results_table(results: Mapping[str, Any]) -> str:
         if results["pdms"].get("sub_score_table"):
             lines += ["", "PDMS and NAVSIM's sub-scores, all held-out scenes (read from NAVSIM's CSV columns):", "",
                       results["pdms"]["sub_score_table"]]
-    lines += ["", "Goals (lower ADE and collision rate are better):", ""]
+    if results["goals"]:
+        lines += ["", "Goals (lower ADE and collision rate are better):", ""]
     for check in results["goals"]:
         verdict = "met" if check["met"] else ("not met" if check["met"] is not None else "n/a (one training seed, no interval)")
         numbers = ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in check["numbers"].items())

@@ -152,7 +152,17 @@ def agent_config(settings: StudySettings, p: Planner, stats: Dict[str, Any], sta
 
 
 def run_stage1(root: Path, out: Path, settings: StudySettings, overrides: Dict[str, Any], seed: int) -> Dict[str, Any]:
-    """Stage 1 of one variant and training seed on the training split (``wajepa pretrain``'s entry point)."""
+    """Stage 1 of one variant and training seed on the training split (``wajepa pretrain``'s entry point),
+    with the held-out Stage-1 curve where ``settings.stage1_curve`` asks for one."""
+    cfg = stage1_config(root, out, settings, overrides, seed)
+    if not settings.stage1_curve:
+        return {**run_pretrain(cfg), "curve": []}
+    recorder = Stage1CurveRecorder(settings.stage1_curve, heldout_clips(root, cfg, settings.stage1_curve_clips), seed)
+    return {**run_pretrain(cfg, extra_callbacks=[recorder]), "curve": recorder.points}
+
+
+def stage1_config(root: Path, out: Path, settings: StudySettings, overrides: Dict[str, Any], seed: int):
+    """The composed ``wajepa pretrain`` config of one Stage-1 cell."""
     a = settings.agent
     cli = [f"data.root={root}", f"data.split={TRAIN_SPLIT}", f"data.image_size=[{settings.image_size[0]},{settings.image_size[1]}]",
            f"data.batch_size={settings.batch_size}", "data.val_fraction=0", f"output_dir={out}", f"seed={seed}",
@@ -163,11 +173,7 @@ def run_stage1(root: Path, out: Path, settings: StudySettings, overrides: Dict[s
            f"model.ema_momentum_start={a['ema_momentum_start']}", f"model.ema_momentum_end={a['ema_momentum_end']}"]
     cli += [f"optim.{k}={v}" for k, v in settings.stage1_optim.items()]
     cli += [f"model.{k}={json.dumps(v) if isinstance(v, bool) else v}" for k, v in overrides.items()]
-    cfg = compose_config(cli, "pretrain_tiny")
-    if not settings.stage1_curve:
-        return {**run_pretrain(cfg), "curve": []}
-    recorder = Stage1CurveRecorder(settings.stage1_curve, heldout_clips(root, cfg, settings.stage1_curve_clips), seed)
-    return {**run_pretrain(cfg, extra_callbacks=[recorder]), "curve": recorder.points}
+    return compose_config(cli, "pretrain_tiny")
 
 
 def heldout_clips(root: Path, cfg, limit: int) -> torch.Tensor:
