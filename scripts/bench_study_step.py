@@ -274,8 +274,10 @@ def main(argv=None) -> int:
             atomic_write_text(args.json, json.dumps({"reference": args.reference, "threads": args.threads,
                                                      "identity": identity, "figures": figures, "profile": table}, indent=1))
     finally:
-        subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(reference)], capture_output=True)
+        # twice --force: a worktree whose 'git worktree add' was stopped half-way is still locked
+        subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", "--force", str(reference)], capture_output=True)
         shutil.rmtree(tmp, ignore_errors=True)
+        subprocess.run(["git", "-C", str(REPO), "worktree", "prune"], capture_output=True)
     return 0
 
 

@@ -43,6 +43,10 @@ ROWS = [
     (["--threads", "-1"], "--threads"),
     (["--stage2-steps", "-5"], "--stage2-steps"),
     (["--planners", "wa-jepa"], "unknown planner"),
+    (["--stage1-curve", "20,10"], "--stage1-curve"),
+    (["--stage1-curve", "10,31"], "beyond the budget"),  # --quick's Stage-1 budget is 30 steps
+    (["--stage1-only", "--planners", "cv,ego_mlp"], "--stage1-only"),  # nothing with a Stage 1 to run
+    (["--stage1-only", "--planners", "wajepa", "--pdms"], "--stage1-only"),  # no planner to score
 ]
 
 
@@ -98,11 +102,19 @@ def test_the_study_step_benchmark_refuses_bad_arguments_before_it_builds_anythin
     from pathlib import Path
 
     script = Path(__file__).resolve().parents[2] / "scripts" / "bench_study_step.py"
-    before = subprocess.run(["git", "-C", str(script.parents[1]), "worktree", "list"], capture_output=True, text=True).stdout
+    before = _bench_worktrees(script.parents[1])
     run = subprocess.run([sys.executable, str(script), *argv], capture_output=True, text=True, timeout=120)
     assert run.returncode == 2 and named in run.stderr and "Traceback" not in run.stderr
-    after = subprocess.run(["git", "-C", str(script.parents[1]), "worktree", "list"], capture_output=True, text=True).stdout
-    assert after == before  # no reference worktree left behind
+    assert _bench_worktrees(script.parents[1]) == before  # no reference worktree left behind
+
+
+def _bench_worktrees(repo) -> set:
+    """The benchmark's reference worktrees of ``repo`` (other worktrees, e.g. a developer's, may come and go)."""
+    import subprocess
+
+    listing = subprocess.run(["git", "-C", str(repo), "worktree", "list", "--porcelain"], capture_output=True, text=True).stdout
+    return {line.split(" ", 1)[1] for line in listing.splitlines()
+            if line.startswith("worktree ") and "bench_study_step_" in line}
 
 
 def test_a_study_step_benchmark_stopped_by_sigterm_removes_its_reference_worktree(tmp_path):
@@ -116,16 +128,13 @@ def test_a_study_step_benchmark_stopped_by_sigterm_removes_its_reference_worktre
 
     repo = Path(__file__).resolve().parents[2]
 
-    def worktrees():
-        return subprocess.run(["git", "-C", str(repo), "worktree", "list"], capture_output=True, text=True).stdout
-
-    before = worktrees()
+    before = _bench_worktrees(repo)
     bench = subprocess.Popen([sys.executable, str(repo / "scripts" / "bench_study_step.py"), "--repeat", "1"],
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
-    while "bench_study_step_" not in worktrees() and bench.poll() is None and time.time() < deadline:
+    while not _bench_worktrees(repo) - before and bench.poll() is None and time.time() < deadline:
         time.sleep(0.2)
-    assert "bench_study_step_" in worktrees(), "the benchmark never created its reference worktree"
+    assert _bench_worktrees(repo) - before, "the benchmark never created its reference worktree"
     bench.send_signal(signal.SIGTERM)
     assert bench.wait(timeout=60) == 128 + signal.SIGTERM
-    assert worktrees() == before
+    assert _bench_worktrees(repo) == before
