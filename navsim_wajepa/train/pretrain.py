@@ -92,6 +92,15 @@ class Stage1Module(pl.LightningModule):
         h = self.model_cfg.history_frames
         return clips[:, :, :h], clips[:, :, h:]
 
+    def on_train_batch_start(self, batch: Any, batch_idx: int) -> None:
+        # The logged step is the optimizer step: Lightning keeps a counter of its own for the loggers
+        # (``_batches_that_stepped``), which resuming from an epoch-end checkpoint with validation every
+        # epoch advances once without a batch (2.6: a gap in TensorBoard at the resume, every later scalar
+        # one step late). One optimizer, automatic optimization: the two counts are one.
+        loop = getattr(self.trainer.fit_loop, "epoch_loop", None)
+        if loop is not None and hasattr(loop, "_batches_that_stepped"):
+            loop._batches_that_stepped = int(self.trainer.global_step)
+
     def training_step(self, batch: Dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
         history, future = self._split(batch)
         loss, logs = self.model.stage1_loss(history, future, generator=self._generator())
@@ -132,6 +141,7 @@ class Stage1Module(pl.LightningModule):
     def on_load_checkpoint(self, checkpoint: Dict[str, Any]) -> None:
         # Resuming with the camera list reordered would swap the camera embeddings without a shape error.
         check_checkpoint_cameras(checkpoint, self.cameras, "the Stage-1 checkpoint to resume")
+        resume_where_the_fit_stopped(checkpoint)
 
     @staticmethod
     def load_model(path: str) -> WAJEPA:
@@ -147,6 +157,57 @@ class Stage1Module(pl.LightningModule):
         o = self.optim
         return build_optimizer(self.model, o["lr_encoder"], o["lr_scene_projector"], o["lr_predictor"],
                                o["weight_decay"], o["warmup_steps"], o["total_steps"], o["min_lr_ratio"])
+
+
+def resume_where_the_fit_stopped(checkpoint: Dict[str, Any]) -> None:
+    """Lightning's loop state in a checkpoint written at an epoch's end or when a fit stopped, made
+    what an uninterrupted run has at that step (in place, before Lightning restores its loops).
+
+    Lightning 2.6 resumes three such checkpoints one off, so that after ``--resume`` every later
+    TensorBoard step, epoch number and epoch-end log differed from the uninterrupted run's (the data
+    and the losses were right: the sampler positions itself from the step counter):
+
+    - written in ``on_train_epoch_end`` of an epoch that ran to its last batch (``ModelCheckpoint``
+      with validation every epoch, as ``pretrain.yaml``): the epoch's end hooks run a second time, and
+      the logger's step counter (``_batches_that_stepped``) comes one ahead: a gap at the resume, every
+      later scalar one step late;
+    - written in ``on_train_end`` after such an epoch (``last.ckpt`` of a run whose ``max_steps`` ends
+      an epoch): the batch count of the ended epoch is kept, so the next epoch is a phantom of one batch;
+    - written in ``on_train_end`` of an epoch that ``max_steps`` cut short: Lightning has counted that
+      epoch as completed, so its remaining batches resume as the next epoch.
+
+    The first two are made "epoch completed, the next one at its batch 0"; the third "this epoch in
+    progress". Other checkpoints (inside an epoch, at a validation's end, an epoch cut short and
+    written in its end hooks) Lightning resumes correctly: they are left as they are."""
+    fit = (checkpoint.get("loops") or {}).get("fit_loop") or {}
+    epochs, batches = fit.get("epoch_progress"), fit.get("epoch_loop.batch_progress")
+    if not isinstance(epochs, dict) or not isinstance(batches, dict):
+        return
+    total = epochs.get("total", {})
+    ready, started, processed, completed = (total.get(k) for k in ("ready", "started", "processed", "completed"))
+    if not isinstance(completed, int) or not ready == started == processed:
+        return
+    ended = bool(batches.get("is_last_batch"))
+    if ended and processed == completed + 1:  # in the ended epoch's end hooks: it is completed
+        for counts in (epochs["total"], epochs["current"]):
+            counts["completed"] = counts["processed"]
+    elif processed != completed or completed < 1:
+        return  # an epoch in progress, or no epoch yet: Lightning's own restart is right
+    elif not ended:  # max_steps cut this epoch: it is still in progress
+        for counts in (epochs["total"], epochs["current"]):
+            counts["processed"] -= 1
+            counts["completed"] -= 1
+        checkpoint["epoch"] = epochs["current"]["completed"]
+        return
+    # the epoch ended: the next one starts at its batch 0 (what Lightning does at an epoch's start)
+    for name in ("epoch_loop.batch_progress", "epoch_loop.scheduler_progress"):
+        if isinstance(fit.get(name), dict):
+            fit[name]["current"] = {k: 0 for k in fit[name]["current"]}
+    optim = (fit.get("epoch_loop.automatic_optimization.optim_progress") or {}).get("optimizer") or {}
+    for tracker in optim.values():
+        tracker["current"] = {k: 0 for k in tracker["current"]}
+    batches["is_last_batch"] = False
+    checkpoint["epoch"] = epochs["current"]["completed"]
 
 
 class EpochShuffleSampler(Sampler):

@@ -128,3 +128,81 @@ def test_skipped_clip_windows_above_the_threshold_are_an_error(tmp_path, run_waj
     assert code == 1 and "skipped clip windows" in err and "missing image" in err and "max_skipped_fraction" in err
     code, out, err = run_wajepa("pretrain", *_args(root, tmp_path / "run", **{"data.max_skipped_fraction": 1.0}))
     assert code == 0 and "skipped clip windows:" in out and "%" in out
+
+
+def _logged_steps(out: Path):
+    """Every scalar ``_logger`` wrote under ``out`` (all TensorBoard versions of the folder, or the CSV
+    logger's ``metrics.csv`` without tensorboard): {tag: [(step, value), ...]} in step order."""
+    found = {}
+    try:
+        from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    except ModuleNotFoundError:  # _logger falls back to CSVLogger
+        import csv
+
+        for table in sorted(out.glob("csv/version_*/metrics.csv")):
+            with table.open(newline="") as f:
+                for row in csv.DictReader(f):
+                    for tag, value in row.items():
+                        if tag != "step" and value != "":
+                            found.setdefault(tag, []).append((int(row["step"]), float(value)))
+    else:
+        for version in sorted(out.glob("tensorboard/version_*")):
+            events = EventAccumulator(str(version))
+            events.Reload()
+            for tag in events.Tags()["scalars"]:
+                found.setdefault(tag, []).extend((e.step, e.value) for e in events.Scalars(tag))
+    return {tag: sorted(rows, key=lambda r: r[0]) for tag, rows in found.items()}
+
+
+EPOCH = 4  # training batches per epoch in data_root (asserted below on the uninterrupted run)
+
+
+@pytest.fixture(scope="module")
+def uninterrupted_logs(data_root, tmp_path_factory):
+    """The scalars of uninterrupted 2*EPOCH-step runs, by trainer.check_val_every_n_epoch (run once each)."""
+    from navsim_wajepa.cli import main
+
+    runs = {}
+
+    def logs(val_every: int):
+        if val_every not in runs:
+            out = tmp_path_factory.mktemp("uninterrupted") / "run"
+            extra = {"trainer.max_steps": 2 * EPOCH, "trainer.check_val_every_n_epoch": val_every}
+            assert main(["pretrain", *_args(data_root, out, **extra)]) == 0
+            runs[val_every] = _logged_steps(out)
+            ends = [step for step, _ in runs[val_every]["train/loss_epoch"]]
+            assert ends == [EPOCH - 1, 2 * EPOCH - 1]  # the data's epoch length
+        return runs[val_every]
+
+    return logs
+
+
+# (steps before the interruption, trainer.check_val_every_n_epoch): last.ckpt written by on_train_end
+# inside an epoch and after one; and written in an epoch's end hooks, as with pretrain.yaml's validation
+# every epoch (each failed before the fix: the epoch counter one ahead, a phantom one-batch epoch, a gap)
+RESUMES = {"mid_epoch": (EPOCH - 1, 1000), "at_an_epoch_end": (EPOCH, 1000),
+           "at_an_epoch_end_validating_every_epoch": (EPOCH, 1)}
+
+
+@pytest.mark.parametrize("case", sorted(RESUMES))
+def test_resume_logs_continue_at_the_next_step(case, data_root, uninterrupted_logs, tmp_path, run_wajepa):
+    """A run of ``first`` steps resumed from its last.ckpt to 2*EPOCH steps, into the same output_dir as
+    the README's --resume, logs train/loss at exactly the steps 0..2*EPOCH-1, each once, as the uninterrupted
+    run does; and from the resume on, every scalar (the epoch counter, the epoch-mean loss, val/*) at the
+    steps, and the epoch counter with the values, of the uninterrupted run."""
+    first, val_every = RESUMES[case]
+    out = tmp_path / "run"
+    extra = {"trainer.check_val_every_n_epoch": val_every}
+    code, _, err = run_wajepa("pretrain", *_args(data_root, out, **extra, **{"trainer.max_steps": first}))
+    assert code == 0, err
+    code, _, err = run_wajepa("pretrain", "--resume", out / "checkpoints" / "last.ckpt",
+                              *_args(data_root, out, **extra, **{"trainer.max_steps": 2 * EPOCH}))
+    assert code == 0, err
+    resumed, uninterrupted = _logged_steps(out), uninterrupted_logs(val_every)
+    steps = [step for step, _ in resumed["train/loss_step"]]
+    assert steps == list(range(2 * EPOCH)) == [step for step, _ in uninterrupted["train/loss_step"]]
+    assert set(resumed) == set(uninterrupted)
+    for tag, rows in uninterrupted.items():
+        after = [(s, round(v, 4) if tag == "epoch" else None) for s, v in resumed[tag] if s >= first]
+        expected = [(s, round(v, 4) if tag == "epoch" else None) for s, v in rows if s >= first]
+        assert after == expected, f"{tag} after resuming at step {first}"
