@@ -3,9 +3,12 @@ deleted; two runs into one folder at once are refused naming the other process."
 
 from __future__ import annotations
 
+import errno
 import os
+import stat
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -61,11 +64,75 @@ def test_a_lock_left_by_a_killed_make_world_is_taken_over(tmp_path):
     assert info.log_names and not lock.exists()
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
-def test_a_read_only_output_folder_is_named_before_anything_is_built(tmp_path, run_wajepa):
+def _writable_by_a_user(folder) -> bool:
+    """What the kernel answers a user who is not root: the owner's write and search bits."""
+    mode = os.stat(folder).st_mode
+    return bool(mode & stat.S_IWUSR) and bool(mode & stat.S_IXUSR)
+
+
+@pytest.fixture
+def as_a_user(monkeypatch):
+    """Permissions as a user who is not root sees them, also when the suite runs as root (who writes
+    into read-only folders): ``os.access`` in the output-path check, and make-world's writes into its
+    folder (the commit's journal and renames), answer from the mode bits, raising PermissionError."""
+    from navsim_wajepa import fileio
+    from navsim_wajepa.world import write as world_write
+
+    real_access, real_write, real_move = os.access, world_write.atomic_write_text, world_write._move
+
+    def access(path, mode, *args, **kwargs):
+        if mode & os.W_OK and os.path.isdir(path) and not _writable_by_a_user(path):
+            return False
+        return real_access(path, mode, *args, **kwargs)
+
+    def refused(path):
+        folder = Path(path).parent
+        if not _writable_by_a_user(folder):
+            raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(path))
+
+    def atomic_write_text(path, text):
+        refused(path)
+        real_write(path, text)
+
+    def move(src, dst):
+        refused(src)
+        refused(dst)
+        real_move(src, dst)
+
+    monkeypatch.setattr(fileio.os, "access", access)
+    monkeypatch.setattr(world_write, "atomic_write_text", atomic_write_text)
+    monkeypatch.setattr(world_write, "_move", move)
+
+
+def test_a_read_only_output_folder_is_named_before_anything_is_built(tmp_path, as_a_user, run_wajepa):
     tmp_path.chmod(0o555)
     try:
-        code, _, err = run_wajepa("make-world", tmp_path / "world", "--logs", "1")
+        code, _, err = run_wajepa("make-world", tmp_path / "world", "--logs", "1", "--frames", "14", "--no-maps")
     finally:
         tmp_path.chmod(0o755)
-    assert code == 2 and "not writable" in err
+    assert code == 2 and f"the folder {tmp_path} is not writable" in err and "Traceback" not in err, err
+    assert list(tmp_path.iterdir()) == []  # no staging folder, no lock
+
+
+def test_an_output_folder_made_read_only_during_the_build_is_named_at_the_commit(tmp_path, as_a_user, run_wajepa,
+                                                                                   monkeypatch):
+    """The folder was writable when make-world checked it and became read-only while the world was built
+    (or the check's answer was wrong, as on some network file systems): the commit's PermissionError is
+    a message naming the file in the folder, exit code 2, and the staged world is removed."""
+    from navsim_wajepa.world import write as world_write
+
+    out = tmp_path / "world"
+    out.mkdir()
+    real_split_yaml = world_write.split_yaml
+
+    def split_yaml(*args, **kwargs):  # the last step before the commit: every log is built and staged
+        out.chmod(0o555)
+        return real_split_yaml(*args, **kwargs)
+
+    monkeypatch.setattr(world_write, "split_yaml", split_yaml)
+    try:
+        code, _, err = run_wajepa("make-world", out, "--logs", "1", "--frames", "14", "--no-maps", "--no-lidar")
+    finally:
+        out.chmod(0o755)
+    assert code == 2 and f"cannot write {out}" in err and "Traceback" not in err, err
+    assert list(out.iterdir()) == [] and sorted(p.name for p in tmp_path.iterdir()) == ["world"]
