@@ -37,7 +37,8 @@ def test_the_three_rules_reproduce_the_papers_overall_hd_scores_from_its_own_tab
 
 
 def _tree(tmp_path, cells, missing=()):
-    """cells: {(dataset, level): [hdscore, ...]}; every metric of an episode = its hdscore."""
+    """cells: {(dataset, level): [hdscore, ...]}; every metric of an episode = its hdscore, but pdms = 1
+    (HUGSIM's hdscore is pdms * rc)."""
     prefixes = {"nuscenes": "nusc_", "waymo": "waymo_", "kitti360": "kitti360_", "pandaset": "pandaset_"}
     scenarios, results = tmp_path / "scenarios", tmp_path / "out"
     for (dataset, level), values in cells.items():
@@ -51,7 +52,7 @@ def _tree(tmp_path, cells, missing=()):
                 continue
             episode = results / f"{prefixes[dataset]}wajepa" / f"{scene}_{mode}"
             episode.mkdir(parents=True)
-            (episode / "eval.json").write_text(json.dumps({**{m: v for m in METRICS}, "details": {}}))
+            (episode / "eval.json").write_text(json.dumps({**{m: v for m in METRICS}, "pdms": 1.0, "details": {}}))
     return results, scenarios
 
 

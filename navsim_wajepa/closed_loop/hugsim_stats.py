@@ -126,7 +126,43 @@ def _read_eval(path: Path) -> Dict[str, float]:
     missing = [m for m in METRICS if m not in data]
     if missing:
         raise HugsimStatsError(f"{path}: eval.json lacks {missing} (expected HUGSIM's {list(METRICS)})")
-    return {m: _score(path, m, data[m]) for m in METRICS}
+    scores = {m: _score(path, m, data[m]) for m in METRICS}
+    _check_agreement(path, scores, data.get("details"))
+    return scores
+
+
+AGREEMENT_TOLERANCE = 1e-6  # HUGSIM writes each of these from the same floats: any real disagreement is an edit
+
+
+def _check_agreement(path: Path, scores: Mapping[str, float], details: object) -> None:
+    """The redundant fields of an eval.json must agree (HUGSIM's ``score_calculator.calculate``):
+    ``hdscore`` is ``pdms * rc``, and each of ``nc, dac, ttc, c, pdms`` is the mean over the
+    per-frame scores of ``details`` (``{timestamp: {nc, dac, ttc, c, pdms}}``, when present and not
+    empty). A file whose fields disagree (edited, merged, or written by another scorer) is named with
+    both fields and values, never averaged in by one of them."""
+    product = scores["pdms"] * scores["rc"]
+    if abs(scores["hdscore"] - product) > AGREEMENT_TOLERANCE:
+        raise HugsimStatsError(f"{path}: 'hdscore' is {scores['hdscore']!r} but 'pdms' * 'rc' is {scores['pdms']!r} * "
+                               f"{scores['rc']!r} = {product!r}; HUGSIM writes hdscore = pdms * rc, so the file "
+                               "contradicts itself")
+    if details is None or details == {}:
+        return
+    if not isinstance(details, dict) or not all(isinstance(v, dict) for v in details.values()):
+        raise HugsimStatsError(f"{path}: 'details' is not HUGSIM's {{timestamp: {{nc, dac, ttc, c, pdms}}}} "
+                               f"(got a {type(details).__name__})")
+    for metric in ("nc", "dac", "ttc", "c", "pdms"):
+        frames = [frame[metric] for frame in details.values() if metric in frame]
+        if not frames:
+            continue
+        if len(frames) != len(details) or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                  for v in frames):
+            raise HugsimStatsError(f"{path}: 'details' has {len(frames)} numeric {metric!r} values for its "
+                                   f"{len(details)} frames; expected one number per frame")
+        mean_ = sum(float(v) for v in frames) / len(frames)
+        if not abs(mean_ - scores[metric]) <= AGREEMENT_TOLERANCE:
+            raise HugsimStatsError(f"{path}: {metric!r} is {scores[metric]!r} but the mean of 'details' over its "
+                                   f"{len(frames)} frames is {mean_!r}; HUGSIM writes that mean, so the file "
+                                   "contradicts itself")
 
 
 def _score(path: Path, metric: str, raw: object) -> float:

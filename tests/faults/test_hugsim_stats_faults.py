@@ -43,7 +43,22 @@ def _results_without_yamls(results, scenarios):
     return results / "waymo_wajepa", "has no waymo scenario YAML"
 
 
-ROWS = {"NaN in eval.json": _nan, "a PDMS of 7.0": _pdms_seven, "a non-numeric value": _non_numeric,
+def _hdscore_not_pdms_times_rc(results, scenarios):  # the tree writes pdms = 1: hdscore must equal rc
+    path = _set(results, "hdscore", 0.75)
+    return path, "'hdscore' is 0.75 but 'pdms' * 'rc'"
+
+
+def _details_disagree(results, scenarios):
+    path = sorted(results.rglob("eval.json"))[0]
+    data = json.loads(path.read_text())
+    data["details"] = {"0.0": {m: data[m] for m in ("nc", "dac", "ttc", "c", "pdms")},
+                       "0.5": {**{m: data[m] for m in ("nc", "dac", "ttc", "c", "pdms")}, "dac": 0.0}}
+    path.write_text(json.dumps(data))
+    return path, f"'dac' is {data['dac']!r} but the mean of 'details' over its 2 frames is {data['dac'] / 2!r}"
+
+
+ROWS = {"NaN in eval.json": _nan, "hdscore is not pdms * rc": _hdscore_not_pdms_times_rc,
+        "per-frame details whose mean is not the summary": _details_disagree, "a PDMS of 7.0": _pdms_seven, "a non-numeric value": _non_numeric,
         "a results folder with the wrong prefix": _wrong_prefix,
         "a dataset whose scenario YAMLs are missing": _results_without_yamls}
 

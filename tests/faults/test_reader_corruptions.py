@@ -98,7 +98,7 @@ def _hugsim_tree(root: Path, eval_text: str, yaml_text: str):
     return root / "out", root / "scenarios"
 
 
-VALID_EVAL = {m: 0.5 for m in METRICS}
+VALID_EVAL = {**{m: 0.5 for m in METRICS}, "rc": 1.0}  # hdscore = pdms * rc, as HUGSIM writes it
 VALID_YAML = yaml.safe_dump({"scene_name": "s", "mode": "easy_00"})
 
 
