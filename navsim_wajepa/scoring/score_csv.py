@@ -247,7 +247,7 @@ def read_score_csv(path: str) -> ScoreFile:
     try:
         check_scenario_rows(path, scenario_rows, columns)
         if protocol in (ONE_STAGE, V1_PDMS):  # the two-stage summary rows are weighted combinations
-            check_summary_agrees(path, scenario_rows, values, summary_token)
+            check_summary_agrees(path, scenario_rows, values, summary_token, summary["valid"])
     except ScoreRowsError as error:
         raise ScoreCSVError(str(error)) from None
     return ScoreFile(

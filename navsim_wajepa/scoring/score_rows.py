@@ -50,15 +50,30 @@ def check_scenario_rows(path: str, rows: pd.DataFrame, columns: Sequence[str]) -
     if len(contradicting):
         raise ScoreRowsError(f"{path}: token {tokens[contradicting.index[0]]!r} says valid=True but its "
                              f"{columns[0]!r} is NaN ({len(contradicting)} such row(s)); a scored scenario has a score")
+    unscored = rows[~valid & scores.notna()]
+    if len(unscored):
+        first = unscored.index[0]
+        raise ScoreRowsError(f"{path}: token {tokens[first]!r} says valid=False but its {columns[0]!r} is {float(scores[first])!r} "
+                             f"({len(unscored)} such row(s)); NAVSIM leaves the metrics of a failed scenario empty, so "
+                             "the row contradicts itself (is it scored or failed?)")
 
 
 SUMMARY_TOLERANCE = 1e-6
 
 
-def check_summary_agrees(path: str, rows: pd.DataFrame, summary: Dict[str, float], summary_token: str) -> None:
+def check_summary_agrees(path: str, rows: pd.DataFrame, summary: Dict[str, float], summary_token: str,
+                         summary_valid: object = None) -> None:
     """The summary row of a one-stage or v1 CSV is, in NAVSIM, the column mean of the per-scenario rows
-    (NaN skipped): a summary that disagrees with its own rows (an edited or merged file) is refused,
-    naming the column and both values, rather than trusted while the rows are ignored."""
+    (NaN skipped), and its ``valid`` is whether every row is valid: a summary that disagrees with its
+    own rows (an edited or merged file) is refused, naming the column and both values, rather than
+    trusted while the rows are ignored."""
+    if summary_valid is not None:
+        all_valid = bool(rows["valid"].map(_is_true).all())
+        if _is_true(summary_valid) != all_valid:
+            failed = int((~rows["valid"].map(_is_true)).sum())
+            raise ScoreRowsError(f"{path}: the {summary_token!r} row says valid={str(summary_valid).strip()}, but {failed} of its "
+                                 f"{len(rows)} scenario rows are valid=False; NAVSIM writes valid=True there only when "
+                                 "every row is valid, so the file contradicts itself")
     for column, value in summary.items():
         mean = float(pd.to_numeric(rows[column], errors="coerce").mean(skipna=True))
         if mean == mean and abs(mean - value) > SUMMARY_TOLERANCE:

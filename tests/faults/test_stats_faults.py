@@ -66,7 +66,30 @@ def _summary_contradicting_rows(tmp: Path):
     return [a, write_one_stage_csv(tmp / "b.csv", 0.6, seed=2)], "says score=0.9, but the mean of its 3 scenario rows is 0.5"
 
 
+def _invalid_row_with_a_score(tmp: Path):
+    a = _edit_row(write_one_stage_csv(tmp / "a.csv", 0.5, seed=1), "valid", False)  # its score 0.5 stays
+    frame = pd.read_csv(a, index_col=0, dtype={"token": str})
+    frame.loc[frame["token"] == "average_all_frames", "valid"] = False  # the summary agrees: only the row contradicts
+    frame.to_csv(a)
+    return [a, write_one_stage_csv(tmp / "b.csv", 0.6, seed=2)], "says valid=False but its 'score' is 0.5"
+
+
+def _summary_valid_with_a_failed_row(tmp: Path):
+    a = write_one_stage_csv(tmp / "a.csv", 0.5, seed=1)
+    frame = pd.read_csv(a, index_col=0, dtype={"token": str})
+    frame["valid"] = frame["valid"].astype(object)
+    frame.loc[0, "valid"] = False
+    frame.loc[0, [c for c in frame.columns if c not in ("token", "valid")]] = float("nan")  # failed: metrics empty
+    scored = frame[frame["token"] != "average_all_frames"]
+    for column in [c for c in frame.columns if c not in ("token", "valid")]:  # the means still agree
+        frame.loc[frame["token"] == "average_all_frames", column] = scored[column].mean(skipna=True)
+    frame.to_csv(a)  # the summary row keeps valid=True
+    return [a, write_one_stage_csv(tmp / "b.csv", 0.6, seed=2)], "row says valid=True, but 1 of its 3 scenario rows"
+
+
 ROWS = {
+    "a valid=False row that has a score": _invalid_row_with_a_score,
+    "a summary row valid=True over a failed row": _summary_valid_with_a_failed_row,
     "a summary row that contradicts its scenario rows": _summary_contradicting_rows,
     "a byte-identical copy under another name is a second seed": _copy_under_another_name,
     "two CSVs in one seed_k folder are two seeds": _two_csvs_in_one_seed_folder,
