@@ -180,8 +180,26 @@ def load_partial(path: Path, seeds: Sequence[int], tokens: Iterable[str]) -> Dic
     if list(partial.get("seeds", [])) != [int(s) for s in seeds]:
         logger.warning("%s was written for seeds %s, not %s: ignored", path, partial.get("seeds"), list(seeds))
         return {}
+    _check_partial_shapes(path, list(partial["seeds"]), partial["poses"])
     wanted = set(tokens)
     return {token: poses for token, poses in partial["poses"].items() if token in wanted}
+
+
+def _check_partial_shapes(path: Path, seeds: List[int], poses_by_token: Dict[str, Any]) -> None:
+    """Each token's poses are ``[S, num_poses, 3]`` with S = ``len(seeds)`` (seed i at index i), one
+    shape for all tokens: a file whose 'poses' disagree with its 'seeds' would hand one seed's
+    trajectory to another, or fail deep in the submission writer; it is named instead."""
+    shapes = {}
+    for token, poses in poses_by_token.items():
+        shape = tuple(getattr(poses, "shape", ()))
+        if len(shape) != 3 or shape[0] != len(seeds) or shape[2] != 3:
+            raise ScoringError(f"{path}: 'poses' of token {token!r} has shape {shape}, but 'seeds' lists {len(seeds)} "
+                               f"seed(s) {seeds}: expected [{len(seeds)}, num_poses, 3]; remove it to sample from the start")
+        shapes.setdefault(shape, token)
+    if len(shapes) > 1:
+        (a, ta), (b, tb) = list(shapes.items())[:2]
+        raise ScoringError(f"{path}: 'poses' of token {ta!r} has shape {a} but of token {tb!r} {b}: one agent samples "
+                           "one shape; remove it to sample from the start")
 
 
 def save_partial(path: Path, seeds: Sequence[int], poses_by_token: Dict[str, np.ndarray]) -> None:

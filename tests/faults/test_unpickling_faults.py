@@ -246,7 +246,7 @@ BAD_FILES = (
     ("OpenScene log", "navsim_logs/mini/log.pkl", [{"token": "a" * 16, "x": np.zeros(40)}], {"a": 1}, _read_log),
     ("feature cache", "cache/log/tok/feature.gz", {"x": np.zeros(40)}, [1, 2], _read_cache),
     ("world record", "synthetic_world/mini/log.pkl", {"drivable_area_wkb": b"x" * 40}, [1], _read_world_record),
-    ("partial sampling", "partial.pkl", {"seeds": [0], "poses": {"a" * 16: np.zeros((8, 3))}}, [0], _read_partial),
+    ("partial sampling", "partial.pkl", {"seeds": [0], "poses": {"a" * 16: np.zeros((1, 8, 3))}}, [0], _read_partial),
     ("submission", "submission.pkl", {"team_name": "t", "first_stage_predictions": [{"a": np.zeros(40)}]}, [0],
      _read_submission),
 )
@@ -274,3 +274,27 @@ def test_a_truncated_file_and_a_file_of_the_wrong_kind_are_each_named(tmp_path, 
         read(path)
     assert str(path) in str(wrong_kind.value), wrong_kind.value
     assert not isinstance(wrong_kind.value, (KeyError, AttributeError, TypeError))  # a named error, not a crash
+
+
+PARTIAL_ROWS = {  # (seeds, poses by token, what the error names); the file is read for exactly these seeds
+    "poses for fewer seeds than 'seeds' lists": ([0, 1], {"a" * 16: np.zeros((1, 8, 3))},
+                                                  "has shape (1, 8, 3), but 'seeds' lists 2"),
+    "poses without a seed axis": ([0], {"a" * 16: np.zeros((8, 3))}, "has shape (8, 3), but 'seeds' lists 1"),
+    "two tokens of different horizons": ([0], {"a" * 16: np.zeros((1, 8, 3)), "b" * 16: np.zeros((1, 6, 3))},
+                                         f"of token {'a' * 16!r} has shape (1, 8, 3) but of token {'b' * 16!r} (1, 6, 3)"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(PARTIAL_ROWS))
+def test_a_partial_sampling_file_whose_poses_contradict_its_seeds_is_named(case, tmp_path):
+    from navsim_wajepa.scoring.errors import ScoringError
+    from navsim_wajepa.scoring.sampling import load_partial
+
+    seeds, poses, message = PARTIAL_ROWS[case]
+    path = tmp_path / "partial.pkl"
+    path.write_bytes(pickle.dumps({"seeds": seeds, "poses": poses}))
+    with pytest.raises(ScoringError) as error:
+        load_partial(path, seeds, list(poses))
+    assert message in str(error.value) and str(path) in str(error.value)
+    path.write_bytes(pickle.dumps({"seeds": seeds, "poses": {t: np.zeros((len(seeds), 8, 3)) for t in poses}}))
+    assert set(load_partial(path, seeds, list(poses))) == set(poses)  # the same file, agreeing, is read
