@@ -74,6 +74,15 @@ def validate_submission(submission: Any, source: str) -> None:
                 raise ScoringError(
                     f"{source}: {key!r} entry {token!r} is not a Trajectory with (num_poses, 3) poses"
                 )
+            # unpickling skips Trajectory.__post_init__, which checks this at construction
+            num_poses = getattr(getattr(trajectory, "trajectory_sampling", None), "num_poses", None)
+            if num_poses is not None and int(num_poses) != np.shape(poses)[0]:
+                raise ScoringError(f"{source}: {key!r} entry {token!r} has {np.shape(poses)[0]} poses but its "
+                                   f"trajectory_sampling says num_poses={num_poses}; the Trajectory contradicts itself")
+    both = sorted(set(submission["first_stage_predictions"][0]) & set(submission["second_stage_predictions"][0]))
+    if both:
+        raise ScoringError(f"{source}: token(s) {both[:3]} are in both 'first_stage_predictions' and "
+                           "'second_stage_predictions'; a scene is of one stage (the merged submission would keep one)")
 
 
 def write_submission(path: Path, submission: Dict[str, Any]) -> None:

@@ -298,3 +298,33 @@ def test_a_partial_sampling_file_whose_poses_contradict_its_seeds_is_named(case,
     assert message in str(error.value) and str(path) in str(error.value)
     path.write_bytes(pickle.dumps({"seeds": seeds, "poses": {t: np.zeros((len(seeds), 8, 3)) for t in poses}}))
     assert set(load_partial(path, seeds, list(poses))) == set(poses)  # the same file, agreeing, is read
+
+
+def _trajectory(num_poses: int, rows: int):
+    from navsim_wajepa.devkit import Trajectory, TrajectorySampling
+
+    trajectory = Trajectory(np.zeros((num_poses, 3), dtype=np.float32), TrajectorySampling(num_poses=num_poses,
+                                                                                            interval_length=0.5))
+    trajectory.poses = np.zeros((rows, 3), dtype=np.float32)  # as a pickle restores it: no __post_init__
+    return trajectory
+
+
+SUBMISSION_ROWS = {  # (first stage, second stage, what the error names)
+    "poses that contradict their trajectory_sampling": ({"a" * 16: _trajectory(8, 6)}, {},
+                                                        "has 6 poses but its trajectory_sampling says num_poses=8"),
+    "a token in both stages": ({"a" * 16: _trajectory(8, 8)}, {"a" * 16: _trajectory(8, 8)},
+                               "are in both 'first_stage_predictions' and 'second_stage_predictions'"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(SUBMISSION_ROWS))
+def test_a_submission_that_contradicts_itself_is_named(case, tmp_path):
+    from navsim_wajepa.scoring.errors import ScoringError
+    from navsim_wajepa.scoring.submission import build_submission, read_submission
+
+    first, second, message = SUBMISSION_ROWS[case]
+    path = tmp_path / "submission.pkl"
+    path.write_bytes(pickle.dumps(build_submission(first, second)))
+    with pytest.raises(ScoringError) as error:
+        read_submission(path)
+    assert message in str(error.value) and str(path) in str(error.value)
