@@ -100,7 +100,13 @@ def score_planners(runner, seeds: Sequence[int]) -> Dict[str, Any]:
 
 def per_token_rows(csv: Path) -> pd.DataFrame:
     """NAVSIM's valid per-token rows of a one-stage (or v1) CSV, indexed by token: ``score`` and every
-    sub-metric column the file has, as NAVSIM wrote them."""
+    sub-metric column the file has, as NAVSIM wrote them. The file is first checked as ``wajepa stats``
+    checks it (``read_score_csv``: a duplicated token, a summary row that contradicts its rows, a valid row
+    without a score, a failed row with one, a value outside [0, 1]), so that the study never averages
+    what ``wajepa stats`` would refuse."""
+    from ..scoring.score_csv import read_score_csv
+
+    read_score_csv(str(csv))
     frame = pd.read_csv(csv, dtype={"token": str})
     frame = frame[frame["valid"].astype(str).str.lower().isin(("true", "1"))]
     frame = frame[frame["token"].str.fullmatch(r"[0-9a-f]{16}")]  # per-token rows, not the summary row

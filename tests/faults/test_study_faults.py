@@ -129,3 +129,17 @@ def test_a_study_step_benchmark_stopped_by_sigterm_removes_its_reference_worktre
     bench.send_signal(signal.SIGTERM)
     assert bench.wait(timeout=60) == 128 + signal.SIGTERM
     assert worktrees() == before
+
+
+def test_the_study_pdms_reader_refuses_a_csv_that_wajepa_stats_refuses(tmp_path):
+    """The study reads NAVSIM's per-token rows itself (``per_token_rows``); a file that contradicts itself
+    (here a token scored twice with two scores, whose mean would be averaged in) is named there too."""
+    from test_stats import write_one_stage_csv
+
+    from navsim_wajepa.scoring.score_csv import ScoreCSVError
+    from navsim_wajepa.study.pdms import per_token_rows
+
+    csv = write_one_stage_csv(tmp_path / "seed0.csv", 0.5, tokens=["a" * 16, "b" * 16, "a" * 16])
+    with pytest.raises(ScoreCSVError) as error:
+        per_token_rows(csv)
+    assert str(csv) in str(error.value) and "more than once" in str(error.value)
