@@ -65,7 +65,16 @@ class CellStore:
     def check_compatible(self) -> None:
         """Refuse a folder whose done cells were computed with other settings."""
         for name in self.done_names():
-            saved = json.loads((self.folder(name) / RECORD).read_text())
+            path = self.folder(name) / RECORD
+            saved = json.loads(path.read_text())
+            if saved.get("cell") != name:
+                raise StudyStateError(f"{path}: 'cell' is {saved.get('cell')!r} but the record is in the folder of cell "
+                                      f"{name!r}; a record copied from another cell is not this one's result")
+            recorded = saved.get("fingerprint")
+            if isinstance(recorded, dict) and fingerprint_digest(recorded) != saved.get("fingerprint_digest"):
+                raise StudyStateError(f"{path}: 'fingerprint_digest' is {saved.get('fingerprint_digest')!r} but its "
+                                      f"'fingerprint' hashes to {fingerprint_digest(recorded)!r}; the record contradicts "
+                                      "itself (edited?), so neither says which settings computed it")
             if saved.get("fingerprint_digest") != self.digest:
                 diff = differences(saved.get("fingerprint", {}), self.fingerprint)
                 raise StudyStateError(

@@ -10,7 +10,7 @@ import json
 import pytest
 
 from navsim_wajepa.cli import main
-from navsim_wajepa.study.cells import CellStore, settings_fingerprint
+from navsim_wajepa.study.cells import CellStore, fingerprint_digest, settings_fingerprint
 from navsim_wajepa.study.protocol import StudySettings
 
 
@@ -143,3 +143,35 @@ def test_the_study_pdms_reader_refuses_a_csv_that_wajepa_stats_refuses(tmp_path)
     with pytest.raises(ScoreCSVError) as error:
         per_token_rows(csv)
     assert str(csv) in str(error.value) and "more than once" in str(error.value)
+
+
+def _edit_record(out, edit):
+    path = out / "runs" / "cv" / "seed_0" / "cell.json"
+    record = json.loads(path.read_text())
+    edit(record)
+    path.write_text(json.dumps(record))
+    return path
+
+
+RECORD_ROWS = {  # an edit of a done cell's record, and what the refusal names
+    "a digest edited to the new settings, its fingerprint left": (  # accepted as done with them before
+        lambda r: r.update(fingerprint_digest=fingerprint_digest(settings_fingerprint(
+            StudySettings.quick().with_overrides(stage2_steps=80).to_dict()))), "'fingerprint_digest' is"),
+    "a fingerprint edited to the new settings, its digest left": (
+        lambda r: r["fingerprint"].update(stage2_steps=80), "'fingerprint_digest' is"),
+    "a record of another cell": (lambda r: r.update(cell="cv/seed_1"), "'cell' is 'cv/seed_1'"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(RECORD_ROWS))
+def test_resume_refuses_a_cell_record_that_contradicts_itself(case, tmp_path, capsys):
+    """A done cell's record carries its settings twice (the fingerprint and its digest) and its name: an
+    edited record whose fingerprint now matches the new settings would otherwise pass as done with them."""
+    out = tmp_path / "study"
+    _done_cell(out, StudySettings.quick().with_overrides(stage2_steps=70))
+    edit, named = RECORD_ROWS[case]
+    path = _edit_record(out, edit)
+    before = _files(out)
+    code, err = _run(["--quick", "--out", out, "--no-progress", "--resume", "--stage2-steps", "80"], capsys)
+    assert code == 2 and named in err and str(path) in err and "Traceback" not in err, err
+    assert _files(out) == before
