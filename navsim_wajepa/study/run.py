@@ -44,7 +44,7 @@ from ..eval import openloop
 from ..eval.baselines import constant_velocity_trajectory, train_ego_mlp
 from ..fileio import OutputPathError, atomic_write_text
 from ..train.pretrain import Stage1Module, compose_config, run_pretrain
-from ..world.situations import situation_tags, vision_situations
+from ..world.situations import read_situations, situation_tags, vision_situations
 from .cells import CellStore, StudyStateError, settings_fingerprint
 from .curves import CurveRecorder, Stage1CurveRecorder, budget_step, curve_summary, stage1_curve_summary
 from .metrics import goal_checks, group_masks, group_values, over_training_seeds, per_scene_metrics
@@ -119,11 +119,9 @@ class StudyData:
             entries[split] = scene_entries(logs)
             sets[split] = SceneFeatureDataset(entries[split], builder_agent.get_feature_builders(),
                                               builder_agent.get_target_builders(), progress=progress)
-            tags[split] = json.loads((root / "synthetic_world" / split / "situations.json").read_text())["scenes"]
+            tags[split] = read_situations(root / "synthetic_world" / split / "situations.json",
+                                          [(log, token) for log, token, _ in entries[split]])
         tokens = [token for _, token, _ in entries[TEST_SPLIT]]
-        missing = [t for t in tokens if t not in tags[TEST_SPLIT]]
-        if missing:
-            raise ValueError(f"{len(missing)} held-out scenes have no situation tag in situations.json (first {missing[0]})")
         poses = OpenSceneLogs.from_data_root(root, TEST_SPLIT, scene_filter=scene_filter, sensor_config=SensorConfig.build_no_sensors())
         scenes = [poses.get_scene_from_token(t) for t in tokens]
         boxes, polygons = openloop.scene_geometry(scenes, root, TEST_SPLIT)

@@ -205,3 +205,49 @@ def situation_shares(entries: Sequence[Dict[str, object]]) -> Dict[str, float]:
     shares = {tag: sum(e["tag"] == tag for e in entries) / n for tag in situation_tags()}
     shares["vision"] = sum(e["tag"] in vision for e in entries) / n
     return shares
+
+
+SHARES_TOLERANCE = 1e-9  # the shares are recomputed from the same scenes: only an edit differs
+
+
+def read_situations(path, scenes: Optional[Sequence[Tuple[str, str]]] = None) -> Dict[str, Dict[str, object]]:
+    """The ``scenes`` of a world's ``situations.json`` ({token: {log, frame, tag, tags, responding_now}}),
+    checked for agreement with the file's redundant fields: ``num_scenes`` is the number of scenes,
+    ``shares`` are ``situation_shares`` of them, and each scene's ``tag`` is one of its ``tags``. With
+    ``scenes`` ((log, token) pairs of the logs being read), each must be listed, under that log. A
+    contradiction is a ``ValueError`` naming the file and both fields (an edited file, or one copied
+    from another world, is never trusted in one field and ignored in another)."""
+    import json
+    from pathlib import Path
+
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as error:
+        raise ValueError(f"{path}: unreadable situations.json: {error}") from None
+    listed = data.get("scenes") if isinstance(data, dict) else None
+    if not isinstance(listed, dict) or not all(isinstance(e, dict) for e in listed.values()):
+        raise ValueError(f"{path}: expected an object with 'scenes': {{token: {{log, frame, tag, tags, ...}}}}")
+    if "num_scenes" in data and data["num_scenes"] != len(listed):
+        raise ValueError(f"{path}: 'num_scenes' is {data['num_scenes']!r} but 'scenes' lists {len(listed)}; "
+                         "the file contradicts itself")
+    for token, entry in listed.items():
+        if "tag" not in entry:
+            raise ValueError(f"{path}: scene {token!r} has no 'tag'")
+        if "tags" in entry and entry["tag"] not in entry["tags"]:
+            raise ValueError(f"{path}: scene {token!r} has 'tag' {entry['tag']!r}, which is not one of its 'tags' "
+                             f"{entry['tags']!r}; the file contradicts itself")
+    if isinstance(data.get("shares"), dict):
+        recomputed = situation_shares(list(listed.values()))
+        for tag, share in sorted(data["shares"].items()):
+            if tag in recomputed and not abs(float(share) - recomputed[tag]) <= SHARES_TOLERANCE:
+                raise ValueError(f"{path}: 'shares' says {tag}={share!r}, but {recomputed[tag]!r} of its 'scenes' are "
+                                 f"tagged so; the file contradicts itself")
+    for log, token in scenes or ():
+        entry = listed.get(token)
+        if entry is None:
+            raise ValueError(f"{path}: scene {token!r} of log {log!r} has no situation tag")
+        if "log" in entry and entry["log"] != log:
+            raise ValueError(f"{path}: scene {token!r} is listed under log {entry['log']!r}, but it is a scene of log "
+                             f"{log!r}; situations.json is not this world's")
+    return listed

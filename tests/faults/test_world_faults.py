@@ -4,6 +4,7 @@ deleted; two runs into one folder at once are refused naming the other process."
 from __future__ import annotations
 
 import errno
+import json
 import os
 import stat
 import subprocess
@@ -136,3 +137,65 @@ def test_an_output_folder_made_read_only_during_the_build_is_named_at_the_commit
         out.chmod(0o755)
     assert code == 2 and f"cannot write {out}" in err and "Traceback" not in err, err
     assert list(out.iterdir()) == [] and sorted(p.name for p in tmp_path.iterdir()) == ["world"]
+
+
+@pytest.fixture(scope="module")
+def situations_file(tmp_path_factory):
+    """A small world's situations.json and the (log, token) pairs of its logs."""
+    from navsim_wajepa.devkit.scene_loading import OpenSceneLogs
+    from navsim_wajepa.devkit.training import scene_entries
+
+    root = tmp_path_factory.mktemp("situations") / "world"
+    write_world(root, num_logs=2, num_frames=20, image_size=(32, 18), maps=False, write_lidar=False)
+    entries = [(log, token) for log, token, _ in scene_entries(OpenSceneLogs.from_data_root(root, "mini"))]
+    return root / "synthetic_world" / "mini" / "situations.json", entries
+
+
+def _num_scenes_off(data, entries):
+    data["num_scenes"] += 1
+    return "'num_scenes' is"
+
+
+def _share_off(data, entries):
+    tag = next(iter(data["scenes"].values()))["tag"]
+    data["shares"][tag] += 0.25
+    return f"'shares' says {tag}="
+
+
+def _tag_not_in_tags(data, entries):
+    entry = next(iter(data["scenes"].values()))
+    entry["tags"] = [t for t in entry["tags"] if t != entry["tag"]] or ["something_else"]
+    return "which is not one of its 'tags'"
+
+
+def _scene_under_another_log(data, entries):
+    log, token = entries[0]
+    data["scenes"][token]["log"] = "another_log"
+    return f"scene {token!r} is listed under log 'another_log', but it is a scene of log {log!r}"
+
+
+def _scene_missing(data, entries):
+    del data["scenes"][entries[-1][1]]
+    data["num_scenes"] -= 1
+    data["shares"] = {}  # no shares to disagree: only the missing scene is named
+    return f"scene {entries[-1][1]!r} of log {entries[-1][0]!r} has no situation tag"
+
+
+SITUATIONS_ROWS = {"num_scenes is not the number of scenes": _num_scenes_off,
+                   "a share that is not the scenes' share": _share_off, "a tag that is not one of its tags": _tag_not_in_tags,
+                   "a scene listed under another log": _scene_under_another_log, "a scene of the logs not listed": _scene_missing}
+
+
+@pytest.mark.parametrize("case", sorted(SITUATIONS_ROWS))
+def test_a_situations_json_that_contradicts_itself_or_its_logs_is_named(case, situations_file, tmp_path):
+    from navsim_wajepa.world.situations import read_situations
+
+    original, entries = situations_file
+    assert read_situations(original, entries)  # the world's own file agrees with itself and its logs
+    data = json.loads(original.read_text())
+    message = SITUATIONS_ROWS[case](data, entries)
+    edited = tmp_path / "situations.json"
+    edited.write_text(json.dumps(data))
+    with pytest.raises(ValueError) as error:
+        read_situations(edited, entries)
+    assert message in str(error.value) and str(edited) in str(error.value)
