@@ -11,8 +11,14 @@ import torch
 
 from navsim_wajepa.eval.baselines import train_ego_mlp
 from navsim_wajepa.study.cells import ARRAYS, RECORD, CellStore, StudyStateError, settings_fingerprint
-from navsim_wajepa.study.curves import (budget_step, converged, curve_steps, curve_summary, heldout_stage1_loss,
-                                        measure_without_side_effects)
+from navsim_wajepa.study.curves import (
+    budget_step,
+    converged,
+    curve_steps,
+    curve_summary,
+    heldout_stage1_loss,
+    measure_without_side_effects,
+)
 from navsim_wajepa.study.protocol import StudySettings
 from navsim_wajepa.study.run import study_cells
 
