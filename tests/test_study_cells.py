@@ -292,3 +292,20 @@ def test_the_attentive_probe_reads_a_tag_that_is_in_the_features_and_stays_at_ch
     assert scores["recall_pedestrian"] is None  # a tag absent from the held-out scenes has no recall
     with pytest.raises(ValueError, match="cut_in"):
         tag_labels(["free", "cut_in"])
+
+
+def test_a_stage1_only_report_shows_the_stage1_curve_and_the_budget_the_rule_reads_from_it():
+    from navsim_wajepa.study.curves import stage1_curve_summary
+    from navsim_wajepa.study.report import results_table
+
+    runs = [[{"step": 100, "loss": 0.30}, {"step": 200, "loss": 0.20}, {"step": 400, "loss": 0.199}],
+            [{"step": 100, "loss": 0.32}, {"step": 200, "loss": 0.21}, {"step": 400, "loss": 0.209}]]
+    curve = stage1_curve_summary(runs, samples_per_step=16)
+    assert curve["budget_step"] == 400 and curve["samples"] == [1600, 3200, 6400]
+    results = {"settings": {"stage1_curve_clips": 256}, "world": {}, "planners": {}, "goals": [],
+               "stage1_curves": {"paper": curve}, "budget_rule": {"stage1_steps": curve["budget_step"]}}
+    table = results_table(results)
+    assert "Stage 1 `paper`" in table and "400 steps (6400 samples)" in table
+    assert "**400 steps**" in table and "ADE [m]" not in table and "Goals" not in table
+    results["budget_rule"] = {"stage2_steps": None}
+    assert "**not found**" in results_table(results)
