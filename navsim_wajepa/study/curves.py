@@ -33,25 +33,38 @@ CURVE_GROUPS = ("all", "vision", "free")
 Evaluate = Callable[[Any], Dict[str, Dict[str, Optional[float]]]]  # trained model -> group -> metric -> value
 
 
-class CurveRecorder(pl.Callback):
-    """Evaluates the agent at the given optimiser steps of a Lightning fit (after the EMA update of that
-    step) and, with ``checkpoint_dir``, saves the checkpoint of each of those steps."""
+class _AtSteps(pl.Callback):
+    """A measurement (``measure``: one curve point's fields) at each of the given optimiser steps of a
+    Lightning fit, once per step, after that step's EMA update."""
 
-    def __init__(self, steps: Sequence[int], evaluate: Evaluate, checkpoint_dir: Optional[Path] = None):
+    def __init__(self, steps: Sequence[int]):
         self.steps = sorted({int(s) for s in steps})
-        self.evaluate = evaluate
-        self.checkpoint_dir = checkpoint_dir
         self.points: List[Dict[str, Any]] = []
 
     def on_train_batch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule, outputs: Any, batch: Any,
                            batch_idx: int) -> None:
         step = int(trainer.global_step)
-        if step not in self.steps or any(p["step"] == step for p in self.points):
-            return
+        if step in self.steps and not any(p["step"] == step for p in self.points):
+            self.points.append({"step": step, **self.measure(trainer, pl_module, step)})
+
+    def measure(self, trainer: pl.Trainer, pl_module: pl.LightningModule, step: int) -> Dict[str, Any]:
+        raise NotImplementedError
+
+
+class CurveRecorder(_AtSteps):
+    """Evaluates the agent at the given optimiser steps of a Lightning fit (after the EMA update of that
+    step) and, with ``checkpoint_dir``, saves the checkpoint of each of those steps."""
+
+    def __init__(self, steps: Sequence[int], evaluate: Evaluate, checkpoint_dir: Optional[Path] = None):
+        super().__init__(steps)
+        self.evaluate = evaluate
+        self.checkpoint_dir = checkpoint_dir
+
+    def measure(self, trainer: pl.Trainer, pl_module: pl.LightningModule, step: int) -> Dict[str, Any]:
         if self.checkpoint_dir is not None:
             trainer.save_checkpoint(str(Path(self.checkpoint_dir) / f"step_{step}.ckpt"), weights_only=False)
         agent = getattr(pl_module, "agent", pl_module)
-        self.points.append({"step": step, "groups": measure_without_side_effects(self.evaluate, agent)})
+        return {"groups": measure_without_side_effects(self.evaluate, agent)}
 
 
 def measure_without_side_effects(evaluate: Evaluate, model: torch.nn.Module) -> Dict[str, Any]:
@@ -66,24 +79,17 @@ def measure_without_side_effects(evaluate: Evaluate, model: torch.nn.Module) -> 
         model.train(was_training)
 
 
-class Stage1CurveRecorder(pl.Callback):
+class Stage1CurveRecorder(_AtSteps):
     """The Stage-1 loss on held-out clips (``heldout_stage1_loss``) at the given optimiser steps of a
     ``wajepa pretrain`` fit (after that step's EMA update of the target encoder)."""
 
     def __init__(self, steps: Sequence[int], clips: torch.Tensor, seed: int, batch_size: int = 32):
-        self.steps = sorted({int(s) for s in steps})
+        super().__init__(steps)
         self.clips, self.seed, self.batch_size = clips, int(seed), int(batch_size)
-        self.points: List[Dict[str, Any]] = []
 
-    def on_train_batch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule, outputs: Any, batch: Any,
-                           batch_idx: int) -> None:
-        step = int(trainer.global_step)
-        if step not in self.steps or any(p["step"] == step for p in self.points):
-            return
-        model = pl_module.model
-        loss = measure_without_side_effects(
-            lambda m: heldout_stage1_loss(m, self.clips, self.seed, self.batch_size), model)
-        self.points.append({"step": step, "loss": loss})
+    def measure(self, trainer: pl.Trainer, pl_module: pl.LightningModule, step: int) -> Dict[str, Any]:
+        return {"loss": measure_without_side_effects(
+            lambda m: heldout_stage1_loss(m, self.clips, self.seed, self.batch_size), pl_module.model)}
 
 
 def heldout_stage1_loss(model: torch.nn.Module, clips: torch.Tensor, seed: int, batch_size: int = 32) -> float:
@@ -141,7 +147,12 @@ def converged(points: Sequence[Mapping[str, Any]], group: str = "all", metric: s
               tolerance: float = CONVERGED_CHANGE) -> Optional[bool]:
     """Whether the metric changed by less than ``tolerance`` (relative) between the last two points;
     None with fewer than two points."""
-    values = [p["groups"][group][metric] for p in points if p["groups"].get(group, {}).get(metric) is not None]
+    return settled([p["groups"][group][metric] for p in points if p["groups"].get(group, {}).get(metric) is not None],
+                   tolerance)
+
+
+def settled(values: Sequence[float], tolerance: float = CONVERGED_CHANGE) -> Optional[bool]:
+    """Whether the last value is within ``tolerance`` (relative) of the one before; None with fewer than two."""
     if len(values) < 2:
         return None
     return abs(values[-1] - values[-2]) <= tolerance * abs(values[-2])
@@ -173,10 +184,10 @@ def stage1_curve_summary(runs: Sequence[Sequence[Mapping[str, Any]]], samples_pe
     for step in steps:
         values = [p["loss"] for points in runs for p in points if p["step"] == step]
         rows.append(asdict(seed_statistics(values)) if values else None)
-    flat = [[{"step": p["step"], "groups": {"all": {"ade": p["loss"]}}} for p in points] for points in runs]
     return {"steps": steps, "samples": [s * samples_per_step for s in steps], "groups": {"held-out": rows},
-            "converged": [converged(points) for points in flat], "budget_step": budget_step(runs, lambda p: p["loss"])}
+            "converged": [settled([p["loss"] for p in sorted(points, key=lambda p: p["step"])]) for points in runs],
+            "budget_step": budget_step(runs, lambda p: p["loss"])}
 
 
-__all__ = ["CurveRecorder", "Stage1CurveRecorder", "curve_steps", "converged", "curve_summary", "stage1_curve_summary",
+__all__ = ["CurveRecorder", "Stage1CurveRecorder", "curve_steps", "converged", "settled", "curve_summary", "stage1_curve_summary",
            "budget_step", "heldout_stage1_loss", "measure_without_side_effects", "CONVERGED_CHANGE", "CURVE_GROUPS"]

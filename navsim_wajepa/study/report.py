@@ -93,12 +93,16 @@ def curves_table(results: Mapping[str, Any], group: str = "all") -> List[str]:
     lines = [f"Learning curves: held-out ADE [m] on {group} scenes at each curve point (sampling seeds {seeds}); "
              f"converged: ADE changed by less than {CONVERGED_CHANGE:.0%} between the last two points.", ""]
     for key, curve in results["curves"].items():
-        label = results["planners"][key]["label"]
-        cells = [f"{step} steps ({samples} samples): {interval_cell(row)}"
-                 for step, samples, row in zip(curve["steps"], curve["samples"], curve["groups"][group])]
-        verdicts = ", ".join({True: "yes", False: "no", None: "n/a"}[c] for c in curve["converged"])
-        lines.append(f"- {label}: " + "; ".join(cells) + f". Converged (per training seed): {verdicts}")
+        lines.append(_curve_line(results["planners"][key]["label"], curve, group, 2))
     return lines
+
+
+def _curve_line(label: str, curve: Mapping[str, Any], group: str, decimals: int) -> str:
+    """One curve of ``curve_summary``'s shape: every point with its interval, and each seed's convergence."""
+    cells = [f"{step} steps ({samples} samples): {interval_cell(row, decimals)}"
+             for step, samples, row in zip(curve["steps"], curve["samples"], curve["groups"][group])]
+    verdicts = ", ".join({True: "yes", False: "no", None: "n/a"}[c] for c in curve["converged"])
+    return f"- {label}: " + "; ".join(cells) + f". Converged (per training seed): {verdicts}"
 
 
 def stage1_curves_table(results: Mapping[str, Any]) -> List[str]:
@@ -109,10 +113,7 @@ def stage1_curves_table(results: Mapping[str, Any]) -> List[str]:
              f"(the same masks, flow times and noise at every point); converged: changed by less than "
              f"{CONVERGED_CHANGE:.0%} between the last two points.", ""]
     for variant, curve in results["stage1_curves"].items():
-        cells = [f"{step} steps ({samples} samples): {interval_cell(row, 4)}"
-                 for step, samples, row in zip(curve["steps"], curve["samples"], curve["groups"]["held-out"])]
-        verdicts = ", ".join({True: "yes", False: "no", None: "n/a"}[c] for c in curve["converged"])
-        lines.append(f"- Stage 1 `{variant}`: " + "; ".join(cells) + f". Converged (per training seed): {verdicts}")
+        lines.append(_curve_line(f"Stage 1 `{variant}`", curve, "held-out", 4))
     return lines
 
 

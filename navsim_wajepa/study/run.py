@@ -412,6 +412,7 @@ class StudyRunner:
         s = self.settings
         counts = {group: int(mask.sum()) for group, mask in self.masks.items()}
         onset = np.isin(self.data.test_tags, vision_situations()) & ~self.data.test_responding
+        stage1_curves = self._stage1_curves()
         curves = {key: curve_summary(runs, s.mlp_batch_size if planner(key).kind == "mlp" else s.batch_size)
                   for key, runs in self.curves.items()}
         return {
@@ -429,25 +430,24 @@ class StudyRunner:
             "timings_s": self.timings,
             "stage2_losses": self.stage2_losses,
             "stage1_losses": {name: result["losses"] for name, result in self.stage1.items()},
-            "stage1_curves": self._stage1_curves(),
-            "budget_rule": self._budget_rule(),
+            "stage1_curves": stage1_curves,
+            "budget_rule": self._budget_rule(curves, stage1_curves),
         }
 
 
-    def _budget_rule(self) -> Dict[str, Optional[int]]:
+    def _budget_rule(self, curves: Dict[str, Any], stage1_curves: Dict[str, Any]) -> Dict[str, Optional[int]]:
         """docs/study.md's budget rule applied to this study's curves (``curves.budget_step``): the Stage-1
         budget from the paper recipe's held-out Stage-1 loss, the Stage-2 budget from WA-JEPA blind's
-        held-out ADE, the MLP budget from both MLPs' held-out ADE; a key is absent without its curves."""
-        ade = lambda p: (p["groups"].get("all") or {}).get("ade")  # noqa: E731
+        held-out ADE (both read off their summaries), the MLP budget from both MLPs' held-out ADE together;
+        a key is absent without its curves."""
         rule: Dict[str, Optional[int]] = {}
-        paper = [r["curve"] for name, r in self.stage1.items() if name.split("/")[0] == "paper" and r["curve"]]
-        if paper:
-            rule["stage1_steps"] = budget_step(paper, lambda p: p["loss"])
-        if self.curves.get("blind"):
-            rule["stage2_steps"] = budget_step(self.curves["blind"], ade)
-        mlps = [k for k in ("ego_mlp", "ego_history_mlp") if self.curves.get(k)]
+        if "paper" in stage1_curves:
+            rule["stage1_steps"] = stage1_curves["paper"]["budget_step"]
+        if "blind" in curves:
+            rule["stage2_steps"] = curves["blind"]["budget_step"]
+        mlps = [points for k in ("ego_mlp", "ego_history_mlp") for points in self.curves.get(k, [])]
         if mlps:
-            rule["mlp_steps"] = budget_step([points for k in mlps for points in self.curves[k]], ade)
+            rule["mlp_steps"] = budget_step(mlps, lambda p: (p["groups"].get("all") or {}).get("ade"))
         return rule
 
     def _stage1_curves(self) -> Dict[str, Any]:
