@@ -51,6 +51,82 @@ def _integers(parser: argparse.ArgumentParser, option: str, text: str) -> tuple:
     return values
 
 
+STAGE1_OPTIM_KEYS = ("lr_encoder", "lr_scene_projector", "lr_predictor", "weight_decay", "warmup_steps", "min_lr_ratio")
+
+
+def _setting_value(text: str, raw: str) -> Any:
+    """A ``--set`` value: a number where it reads as one (YAML 1.1 would keep ``3e-3`` a string), else YAML."""
+    import yaml
+
+    for kind in (int, float):
+        try:
+            return kind(raw)
+        except ValueError:
+            pass
+    try:
+        value = yaml.safe_load(raw)
+    except yaml.YAMLError as error:
+        raise ValueError(f"--set {text!r}: the value {raw!r} is not YAML ({' '.join(str(error).split())})") from None
+    if value is None:
+        raise ValueError(f"--set {text!r}: expected a value after '='")
+    return value
+
+
+def apply_setting(settings: StudySettings, text: str) -> StudySettings:
+    """``settings`` with one ``--set`` applied: ``agent.KEY=VALUE`` (a ``WAJEPAAgentConfig`` field of the
+    toy configuration every WA-JEPA variant shares, e.g. ``agent.lr_encoder=3e-3`` or
+    ``agent.encoder_overrides.patch_size=8``) or ``stage1_optim.KEY=VALUE`` (Stage 1's optimiser). The
+    value is read as YAML (``8``, ``3e-3``, ``true``, ``[1, 2]``). A ``ValueError`` names what was wrong."""
+    import dataclasses
+
+    from ..agent.config import WAJEPAAgentConfig
+
+    path, sep, raw = text.partition("=")
+    keys = path.strip().split(".")
+    if not sep or len(keys) < 2 or not all(keys):
+        raise ValueError(f"--set {text!r}: expected agent.KEY=VALUE or stage1_optim.KEY=VALUE")
+    group, key = keys[0], keys[1]
+    if group == "agent":
+        fixed = {"image_size": "the study's image size is StudySettings.image_size", "total_steps": "use --stage2-steps",
+                 "stage1_checkpoint": "the study sets it per cell", "action_mean": "the study computes it",
+                 "action_std": "the study computes it"}
+        if key in fixed:
+            raise ValueError(f"--set {text!r}: agent.{key} is not settable here ({fixed[key]})")
+        settable = {f.name for f in dataclasses.fields(WAJEPAAgentConfig) if f.init} - set(fixed)
+        nested = {"encoder_overrides"}
+    elif group == "stage1_optim":
+        settable, nested = set(STAGE1_OPTIM_KEYS), set()
+    else:
+        raise ValueError(f"--set {text!r}: expected agent.KEY=VALUE or stage1_optim.KEY=VALUE, got group {group!r}")
+    if key not in settable:
+        raise ValueError(f"--set {text!r}: {group}.{key} is not a setting; choose from {', '.join(sorted(settable))}")
+    if len(keys) > 3 or (len(keys) == 3 and key not in nested):
+        raise ValueError(f"--set {text!r}: only {', '.join(f'{group}.{n}.KEY' for n in sorted(nested)) or 'GROUP.KEY'} "
+                         "takes a key inside it")
+    value = _setting_value(text, raw)
+    default = (getattr(settings, group).get(key) if key in getattr(settings, group) else
+               {f.name: f.default for f in dataclasses.fields(WAJEPAAgentConfig)}.get(key))
+    numeric = isinstance(default, (int, float)) and not isinstance(default, bool)
+    if len(keys) == 2 and numeric and (isinstance(value, bool) or not isinstance(value, (int, float))):
+        raise ValueError(f"--set {text!r}: {group}.{key} is a number (default {default}), got {raw!r}")
+    tree = dict(getattr(settings, group))
+    if len(keys) == 3:  # e.g. agent.encoder_overrides.patch_size
+        tree[key] = {**(tree.get(key) or {}), keys[2]: value}
+    else:
+        tree[key] = value
+    if group == "agent":  # the agent's own checks, now rather than in a cell an hour later
+        try:
+            WAJEPAAgentConfig(**{**tree, "image_size": settings.image_size})
+        except (TypeError, ValueError) as error:
+            raise ValueError(f"--set {text!r}: {error}") from None
+        patch = (tree.get("encoder_overrides") or {}).get("patch_size")
+        if patch is not None and (not isinstance(patch, int) or patch < 1
+                                  or any(size % patch for size in settings.image_size)):
+            raise ValueError(f"--set {text!r}: patch_size must be a positive integer dividing the study's image size "
+                             f"{tuple(settings.image_size)}, got {patch!r}")
+    return settings.with_overrides(**{group: tree})
+
+
 def study_cli(argv: Optional[List[str]] = None) -> int:
     parser = argparse.ArgumentParser(prog="wajepa study", description="Does WA-JEPA learn to drive from its cameras? The toy-scale study of the paper's claims.")
     parser.add_argument("--out", type=Path, default=Path("wajepa_study"), help="output folder (default ./wajepa_study)")
@@ -75,6 +151,10 @@ def study_cli(argv: Optional[List[str]] = None) -> int:
     parser.add_argument("--keep-curve-checkpoints", action="store_true", help="save a checkpoint at every curve point")
     for name in ("stage1", "stage2", "mlp"):
         parser.add_argument(f"--{name}-steps", type=int, default=None, help=f"{name} training budget in optimiser steps")
+    parser.add_argument("--set", action="append", default=[], metavar="GROUP.KEY=VALUE",
+                        help="change the toy configuration every WA-JEPA variant shares (repeatable): agent.KEY=VALUE "
+                             "(e.g. agent.encoder_overrides.patch_size=8, agent.lr_encoder=3e-3) or "
+                             "stage1_optim.KEY=VALUE; recorded in results.json and in every cell's fingerprint")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     check_output_dir(args.out)
@@ -84,6 +164,11 @@ def study_cli(argv: Optional[List[str]] = None) -> int:
         parser.error(f"--threads and --jobs must be positive, got {threads} and {jobs}")
     torch.set_num_threads(threads)
     settings = StudySettings.quick() if args.quick else StudySettings.full()
+    try:
+        for text in args.set:
+            settings = apply_setting(settings, text)
+    except ValueError as error:
+        parser.error(str(error))
     budgets = {f"{n}_steps": getattr(args, f"{n}_steps") for n in ("stage1", "stage2", "mlp")}
     if any(v is not None and v < 1 for v in budgets.values()):
         parser.error(f"--stage1-steps, --stage2-steps and --mlp-steps must be positive, got {budgets}")
@@ -134,4 +219,4 @@ def study_cli(argv: Optional[List[str]] = None) -> int:
 
 
 
-__all__ = ["run_study", "study_cli"]
+__all__ = ["apply_setting", "run_study", "study_cli"]

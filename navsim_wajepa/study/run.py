@@ -169,6 +169,8 @@ def stage1_config(root: Path, out: Path, settings: StudySettings, overrides: Dic
            f"model.encoder_arch={a['encoder_arch']}", f"model.predictor_width={a['predictor_width']}",
            f"model.predictor_depth={a['predictor_depth']}", f"model.predictor_heads={a['predictor_heads']}",
            f"model.ema_momentum_start={a['ema_momentum_start']}", f"model.ema_momentum_end={a['ema_momentum_end']}"]
+    if a.get("encoder_overrides"):  # Stage 1 trains the encoder Stage 2 loads: the same architecture
+        cli += [f"+model.encoder_overrides.{k}={json.dumps(v)}" for k, v in a["encoder_overrides"].items()]
     cli += [f"optim.{k}={v}" for k, v in settings.stage1_optim.items()]
     cli += [f"model.{k}={json.dumps(v) if isinstance(v, bool) else v}" for k, v in overrides.items()]
     return compose_config(cli, "pretrain_tiny")
