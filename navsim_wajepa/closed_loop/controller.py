@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Tuple
+from typing import Optional, Tuple
 
 import numpy as np
 
@@ -266,7 +266,12 @@ class _Rollout:
     b_mats: np.ndarray
 
 
-def _rollout(start: np.ndarray, inputs: np.ndarray, policy=None, nominal: _Rollout = None) -> _Rollout:
+def _rollout(
+    start: np.ndarray,
+    inputs: np.ndarray,
+    policy: Optional[Tuple[np.ndarray, np.ndarray]] = None,
+    nominal: Optional[_Rollout] = None,
+) -> _Rollout:
     """Drive the solver's bicycle from ``start``. Open loop: apply ``inputs``. Closed loop (``policy`` =
     (gains, offsets) about ``nominal``): apply nominal input + gain @ (state - nominal state) + offset, as
     nuPlan's ``_update_inputs_with_policy`` (its follow-up rollout repeats the same states)."""
