@@ -24,6 +24,7 @@ COMMANDS: Dict[str, Tuple[str, str]] = {
     "demo": ("navsim_wajepa.demo:demo_cli", "the whole pipeline on the embedded synthetic world (CPU)"),
     "study": ("navsim_wajepa.study.main:study_cli", "does it learn from its cameras? the toy-scale study of the paper's claims"),
     "hugsim-stats": ("navsim_wajepa.closed_loop.hugsim_stats:hugsim_stats_cli", "HD-Score tables of HUGSIM closed-loop results"),
+    "closed-loop": ("navsim_wajepa.closed_loop.drive:closed_loop_cli", "closed loop on the synthetic world, HUGSIM's protocol and HD-Score"),
     "profile": ("navsim_wajepa.eval.profile:profile_cli", "FLOPs, memory, time and GPU-hour projections of an agent config"),
     "navsim-searchpath": ("navsim_wajepa.searchpath:searchpath_cli", "print the hydra.searchpath override for NAVSIM"),
     "doctor": ("navsim_wajepa.doctor:doctor_cli", "which devkits, versions, data roots, maps, torch/CUDA and simplejpeg were found"),

@@ -238,6 +238,12 @@ def _log_error(episode_dir: Path, what: str) -> None:
     print(f"wajepa hugsim client: {what} failed; answered None (see wajepa_client_errors.log)", file=sys.stderr)
 
 
+def _agent_override(override: str) -> str:
+    """``config.x=1`` -> ``agent.config.x=1`` (``+config.x=1`` -> ``+agent.config.x=1``); ``agent.*`` as given."""
+    plus, body = ("+", override[1:]) if override.startswith("+") else ("", override)
+    return plus + (body if body.startswith("agent.") else f"agent.{body}")
+
+
 def load_agent(checkpoint: str, overrides: Sequence[str] = (), agent_config: str = "wa_jepa_agent", device: str = "cuda"):
     """The agent of a NAVSIM agent config (``agent_configs/agent/<agent_config>.yaml`` plus
     ``config.<field>=value`` overrides) with ``checkpoint`` loaded, on ``device``, in eval mode."""
@@ -246,7 +252,7 @@ def load_agent(checkpoint: str, overrides: Sequence[str] = (), agent_config: str
 
     with initialize_config_module("navsim_wajepa.agent_configs", version_base=None):
         cfg = compose(config_name=f"agent/{agent_config}",
-                      overrides=[o if o.startswith("agent.") else f"agent.{o}" for o in overrides]).agent
+                      overrides=[_agent_override(o) for o in overrides]).agent
     cfg.checkpoint_path = str(checkpoint)
     # the devkit's TrajectorySampling (nuPlan's when installed, the stand-in otherwise)
     cfg.trajectory_sampling._target_ = "navsim_wajepa.devkit.TrajectorySampling"
@@ -268,7 +274,7 @@ def client_cli(argv: Optional[List[str]] = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="sampling seed of step 0; step k uses seed + k")
     parser.add_argument("--device", default="cuda")
     parser.add_argument("overrides", nargs="*", help="agent config overrides, e.g. config.num_sampling_steps=4")
-    args = parser.parse_args(argv)
+    args = parser.parse_intermixed_args(argv)  # the overrides may follow the options
     if not args.episode_dir.is_dir():
         parser.error(f"no episode folder {args.episode_dir}")
     alive = parent_alive(os.getppid())  # HUGSIM launches the client (scripts/hugsim_client.sh execs it)

@@ -4,10 +4,11 @@ Inputs (HUGSIM at ead17f2):
 
 - the scenario set, ``DIR/<dataset>/<scene>-<level>-<NN>.yaml`` (or ``DIR/scenarios/<dataset>/...``), each
   with ``scene_name`` and ``mode`` (e.g. ``easy_00``): the source of truth for which episodes exist. The
-  folder names the source dataset (``kitti360``, ``nuscenes``, ``pandaset``, ``waymo``); the ``mode``
+  folder names the source dataset (``kitti360``, ``nuscenes``, ``pandaset``, ``waymo``, or ``synthetic`` for
+  the world's own closed loop, ``wajepa closed-loop run``); the ``mode``
   prefix names the difficulty level (``easy``, ``medium``, ``hard``, ``extreme``);
 - HUGSIM's output, ``RESULTS_DIR/<prefix><agent>/<scene_name>_<mode>/eval.json`` with ``nc, dac, ttc, c,
-  pdms, rc, hdscore``; the prefixes are ``nusc_``, ``kitti360_``, ``pandaset_`` and ``waymo_``.
+  pdms, rc, hdscore``; the prefixes are ``nusc_``, ``kitti360_``, ``pandaset_``, ``waymo_`` (and ``synthetic_``).
 
 An episode without ``eval.json`` (the agent crashed or sent ``None``, the client died, or no frame could be
 scored) counts as 0 in every metric (``--missing zero``) or is left out (``--missing exclude``); the
@@ -37,8 +38,10 @@ from typing import Dict, List, Mapping, Optional, Sequence, Tuple
 
 METRICS = ("nc", "dac", "ttc", "c", "pdms", "rc", "hdscore")
 METRIC_LABELS = {"nc": "NC", "dac": "DAC", "ttc": "TTC", "c": "COM", "pdms": "PDMS", "rc": "RC", "hdscore": "HD-Score"}
-DATASETS = ("nuscenes", "kitti360", "waymo", "pandaset")
-OUTPUT_PREFIX = {"nuscenes": "nusc_", "kitti360": "kitti360_", "pandaset": "pandaset_", "waymo": "waymo_"}
+# HUGSIM's four source datasets, and ``synthetic``: the world's closed loop (``wajepa closed-loop run``)
+DATASETS = ("nuscenes", "kitti360", "waymo", "pandaset", "synthetic")
+OUTPUT_PREFIX = {"nuscenes": "nusc_", "kitti360": "kitti360_", "pandaset": "pandaset_", "waymo": "waymo_",
+                 "synthetic": "synthetic_"}
 LEVELS = ("easy", "medium", "hard", "extreme")
 
 

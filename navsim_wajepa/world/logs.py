@@ -226,7 +226,7 @@ def _paint_layers(net: RoadNetwork) -> List[object]:
     return items
 
 
-def _light_head_boxes(world: LogWorld, t: float) -> BoxSet:
+def light_head_boxes(world: LogWorld, t: float) -> BoxSet:
     if not world.light_heads:
         return BoxSet.empty()
     centres, colours, yaws = [], [], []
@@ -242,21 +242,31 @@ def _light_head_boxes(world: LogWorld, t: float) -> BoxSet:
 
 def _object_boxes(world: LogWorld, step: int) -> BoxSet:
     sel = [t for t in world.tracks if t.valid[step]]
-    if not sel:
+    braking = [world.mix.brake_lights and t.accel is not None and t.accel[step] < -BRAKE_LIGHT_DECEL for t in sel]
+    return agent_boxes(world, sel, np.array([t.xy[step] for t in sel]).reshape(-1, 2),
+                       np.array([t.heading[step] for t in sel]), np.array(braking, bool))
+
+
+def agent_boxes(world: LogWorld, tracks: Sequence[Track], xy: np.ndarray, heading: np.ndarray, braking: np.ndarray) -> BoxSet:
+    """The boxes of ``tracks`` at centre positions ``xy`` and ``heading`` (the log's, or a closed loop's),
+    with brake lights on the vehicles ``braking`` says."""
+    if not len(tracks):
         return BoxSet.empty()
-    centre = np.array([[t.xy[step, 0], t.xy[step, 1], t.size[2] / 2] for t in sel])
-    kind = np.array([BOX_VEHICLE if t.name == "vehicle" else BOX_PLAIN for t in sel])
-    boxes = BoxSet(centre, np.array([t.size for t in sel]), np.array([t.heading[step] for t in sel]), np.array([t.colour for t in sel], np.uint8), kind)
-    braking = [t for t in sel if world.mix.brake_lights and t.accel is not None and t.accel[step] < -BRAKE_LIGHT_DECEL]
-    return BoxSet.concat([boxes, _brake_light_boxes(braking, step)]) if braking else boxes
+    centre = np.array([[xy[i, 0], xy[i, 1], t.size[2] / 2] for i, t in enumerate(tracks)])
+    kind = np.array([BOX_VEHICLE if t.name == "vehicle" else BOX_PLAIN for t in tracks])
+    boxes = BoxSet(centre, np.array([t.size for t in tracks]), np.asarray(heading, float),
+                   np.array([t.colour for t in tracks], np.uint8), kind)
+    lit = [i for i, b in enumerate(braking) if b]
+    if not lit:
+        return boxes
+    return BoxSet.concat([boxes, _brake_light_boxes([tracks[i] for i in lit], xy[lit], np.asarray(heading, float)[lit])])
 
 
-def _brake_light_boxes(tracks: Sequence[Track], step: int) -> BoxSet:
-    """A bright red bar across the rear of each braking vehicle, at tail-light height."""
-    heading = np.array([t.heading[step] for t in tracks])
+def _brake_light_boxes(tracks: Sequence[Track], xy: np.ndarray, heading: np.ndarray) -> BoxSet:
+    """A bright red bar across the rear of each braking vehicle (centre ``xy``, ``heading``), at tail-light height."""
     back = np.stack([np.cos(heading), np.sin(heading)], axis=1) * np.array([[t.size[0] / 2 + 0.03] for t in tracks])
-    xy = np.array([t.xy[step] for t in tracks]) - back
-    centre = np.concatenate([xy, np.array([[min(1.0, 0.6 * t.size[2])] for t in tracks])], axis=1)
+    rear = np.asarray(xy) - back
+    centre = np.concatenate([rear, np.array([[min(1.0, 0.6 * t.size[2])] for t in tracks])], axis=1)
     size = np.array([[0.08, 0.92 * t.size[1], 0.3] for t in tracks])
     n = len(tracks)
     return BoxSet(centre, size, heading, np.tile(np.array([255, 25, 25], np.uint8), (n, 1)), np.full(n, BOX_PLAIN))
@@ -438,7 +448,7 @@ def render_log(
 
 
 def render_frame(world: LogWorld, renderer: WorldRenderer, rays, pose, step: int, sensor_root: Path, token: str, quality: int) -> None:
-    boxes = BoxSet.concat([world.static_boxes, _light_head_boxes(world, step * SIM_DT), _object_boxes(world, step)])
+    boxes = BoxSet.concat([world.static_boxes, light_head_boxes(world, step * SIM_DT), _object_boxes(world, step)])
     images = renderer.render(pose, boxes)
     points = simulate_lidar(pose, boxes, rays) if rays is not None else None
     _write_sensors(sensor_root, world.log_name, token, images, points, quality)

@@ -1,0 +1,216 @@
+"""The synthetic world as a HUGSIM-protocol closed loop: the protocol is the fake server's, the ego's own
+plans move it, red lights and the stopped truck are where the world put them, and the log's own drive
+scores what HUGSIM would give it."""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+
+import numpy as np
+import pytest
+
+from navsim_wajepa.closed_loop import fake_hugsim
+from navsim_wajepa.closed_loop.hd_score import comfort, drivable_area_compliance, frame_pdms, planned_poses
+from navsim_wajepa.closed_loop.serve import expert_planner, run_episode
+from navsim_wajepa.closed_loop.world_sim import (
+    EpisodeSpec,
+    WorldSim,
+    WorldSimError,
+    ego_polygon,
+    log_world,
+    split_episodes,
+)
+from tests._closed_loop_world import OBSTACLE, PEDESTRIAN, RED_LIGHT, log_name, write_closed_loop_world
+
+WINDOW_S = 8.0
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    return write_closed_loop_world(tmp_path_factory.mktemp("closed_loop_world"))
+
+
+def _episode(world, which):
+    (spec,) = [e for e in split_episodes(world, which[0], WINDOW_S) if e.log_name == log_name(which)]
+    return spec
+
+
+def _route_follower(sim: WorldSim, speed: float):
+    """A plan along the log's route ahead of the ego at a constant ``speed``: it ignores lights and objects."""
+    path = sim.world.ego.path
+
+    def plan(obs, info):
+        s_now = float(path.s[int(np.argmin(np.hypot(path.xy[:, 0] - sim.state.x, path.xy[:, 1] - sim.state.y)))])
+        x, y, _, _ = path.pose(s_now + speed * 0.5 * np.arange(1, 9))
+        c, s = math.cos(sim.state.yaw), math.sin(sim.state.yaw)
+        dx, dy = x - sim.state.x, y - sim.state.y
+        return np.stack([-(-s * dx + c * dy), c * dx + s * dy], axis=1)
+
+    return plan
+
+
+def test_the_episodes_are_windows_of_the_held_out_logs_tagged_with_their_situations(world):
+    assert _episode(world, OBSTACLE).tag == "obstacle"
+    assert _episode(world, RED_LIGHT).tag == "red_light"
+    spec = _episode(world, PEDESTRIAN)
+    assert spec.start_frame == 3 and spec.frames == 16 and "pedestrian" in spec.tags
+    with pytest.raises(WorldSimError, match="no world split 'nope'"):
+        split_episodes(world, "nope")
+
+
+def test_the_rebuilt_world_drives_the_ego_of_its_world_record(world):
+    spec = _episode(world, OBSTACLE)
+    rebuilt = log_world(world, spec.split, spec.log_name)
+    assert any(t.role == "obstacle" for t in rebuilt.tracks)
+    with pytest.raises(WorldSimError, match="not a log of split 'cl_b'"):
+        log_world(world, "cl_b", spec.log_name)
+
+
+def test_the_world_server_sends_what_the_fake_server_sends(world, tmp_path):
+    sim = WorldSim(world, _episode(world, PEDESTRIAN))
+    fake = fake_hugsim.FakeHugsim(tmp_path / "fake")
+    (obs, info), (fake_obs, fake_info) = sim.observation(), fake.observation()
+    assert set(info) == set(fake_info) and set(obs) == set(fake_obs)
+    for kind in ("rgb", "semantic", "depth"):
+        assert set(obs[kind]) == set(fake_obs[kind]) == set(fake_hugsim.CAMERAS)
+        for camera in fake_hugsim.CAMERAS:
+            assert obs[kind][camera].shape == fake_obs[kind][camera].shape
+            assert obs[kind][camera].dtype == fake_obs[kind][camera].dtype
+    for key in ("ego_pos", "ego_rot"):
+        assert np.asarray(info[key]).shape == (3,)
+    assert len(info["ego_box"]) == 7 and all(len(b) == 7 for b in info["obj_boxes"]) and info["obj_boxes"]
+    assert set(info["cam_params"]) == set(fake_info["cam_params"])
+    for camera, params in info["cam_params"].items():
+        assert set(params) == {"intrinsic", "v2c", "l2c"} and params["v2c"].shape == (4, 4)
+        assert set(params["intrinsic"]) == set(fake_info["cam_params"][camera]["intrinsic"])
+        assert 0.3 < params["intrinsic"]["fovx"] < 3.0  # radians, as HUGSIM sends them
+    assert info["command"] in (0, 1, 2) and np.allclose(info["ego_box"][:2], 0.0) and info["timestamp"] == 0.0
+    sim.apply(np.stack([np.zeros(8), np.arange(1, 9) * 2.0], axis=1))
+    _, second = sim.observation()
+    assert set(second) == set(info) | {"rc", "collision"} and second["timestamp"] == 0.25
+
+
+def test_the_launched_hugsim_client_drives_the_world_and_exits_on_done(world, tmp_path, monkeypatch):
+    import torch
+    from hydra import compose, initialize_config_module
+    from hydra.utils import instantiate
+
+    from navsim_wajepa.closed_loop.drive import CLIENT_SCRIPT
+
+    with initialize_config_module("navsim_wajepa.agent_configs", version_base=None):
+        cfg = compose(config_name="agent/wa_jepa_agent_tiny").agent
+    cfg.trajectory_sampling._target_ = "navsim_wajepa.devkit.TrajectorySampling"
+    torch.manual_seed(0)
+    agent = instantiate(cfg)
+    checkpoint = tmp_path / "tiny.ckpt"
+    torch.save({"state_dict": {f"agent.{k}": v for k, v in agent.state_dict().items()}}, checkpoint)
+    env = dict(__import__("os").environ, WAJEPA_CHECKPOINT=str(checkpoint), WAJEPA_AGENT_CONFIG="wa_jepa_agent_tiny",
+               WAJEPA_PYTHON=sys.executable, WAJEPA_DEVICE="cpu", OMP_NUM_THREADS="1")
+    sim = WorldSim(world, _episode(world, PEDESTRIAN))
+    sim.time_limit = 2.0  # 8 exchanges are enough to show the protocol
+    record = run_episode(sim, tmp_path / "episode", client_argv=["sh", str(CLIENT_SCRIPT)], env=env)
+    log = (tmp_path / "episode" / "output.txt").read_text()
+    assert record["status"] == "scored", (record, log[-3000:])
+    assert record["steps"] >= 1 and f"{record['steps']} plans sent" in log
+    scores = json.loads((tmp_path / "episode" / "eval.json").read_text())
+    assert set(scores) == {"nc", "dac", "ttc", "c", "pdms", "rc", "hdscore", "details"}
+    assert len(scores["details"]) == record["steps"]
+
+
+def test_braking_to_a_stop_before_the_red_light_gives_no_violation_and_driving_through_gives_one(world, tmp_path):
+    short = _episode(world, RED_LIGHT)
+    # 13.5 s: the log's ego stops at the light at 10 s and waits past the window's end (release at 15.5 s)
+    spec = EpisodeSpec(short.split, short.log_name, short.start_frame, 27, short.tag, short.tags)
+    sim = WorldSim(world, spec, image_size=(36, 64))
+    stopped = run_episode(sim, tmp_path / "expert", planner=expert_planner(sim))
+    assert stopped["red_light_violations"] == 0 and not stopped["collision"]
+    assert min(f["ego"][3] for f in stopped["frames"]) < 0.5  # it did stand at the light
+    sim = WorldSim(world, spec, image_size=(36, 64))
+    through = run_episode(sim, tmp_path / "through", planner=_route_follower(sim, speed=8.0))
+    assert through["red_light_violations"] >= 1
+    assert through["events"][0]["event"] == "red_light"
+
+
+def test_driving_into_the_stopped_truck_collides_at_the_step_its_box_is_first_reached(world, tmp_path):
+    spec = _episode(world, OBSTACLE)
+    sim = WorldSim(world, spec, image_size=(36, 64))
+    record = run_episode(sim, tmp_path / "truck", planner=_route_follower(sim, speed=8.0))
+    assert record["end"] == "collision" and record["collision"]
+    (truck,) = [t for t in sim.world.tracks if t.role == "obstacle"]
+    from navsim_wajepa.closed_loop.world_sim import _box_polygon
+
+    def touches(frame_index):  # the ego after the step that frame recorded, against the truck's box
+        x, y, yaw = sim.frames[frame_index + 1].ego[:3] if frame_index + 1 < len(sim.frames) else \
+            (sim.state.x, sim.state.y, sim.state.yaw)
+        i = int(round(sim.log_index((frame_index + 1) * 0.25)))
+        box = _box_polygon(float(truck.xy[i, 0]), float(truck.xy[i, 1]), float(truck.heading[i]), truck.size[0], truck.size[1])
+        return ego_polygon(x, y, yaw).intersects(box)
+
+    hit = [i for i, f in enumerate(sim.frames) if f.collision]
+    assert hit == [len(sim.frames) - 1]  # the episode ends at its first collision
+    assert touches(hit[0]) and not any(touches(i) for i in range(hit[0]))
+
+
+def test_on_the_logs_own_poses_the_cameras_show_the_logs_frames_and_every_metric_is_perfect(world, tmp_path):
+    from PIL import Image
+
+    for which in (PEDESTRIAN, RED_LIGHT):
+        spec = _episode(world, which)
+        sim = WorldSim(world, spec, image_size=None, replay_ego=True)
+        tokens = sim.world.frame_tokens
+        plan = expert_planner(sim)
+        differences = []
+        while not sim.done:
+            obs, info = sim.observation()
+            if sim.step_index % 2 == 0:  # a log frame every 0.5 s
+                token = tokens[spec.start_frame + sim.step_index // 2]
+                jpeg = np.asarray(Image.open(world / "sensor_blobs" / spec.split / spec.log_name / "CAM_F0" / f"{token}.jpg"))
+                differences.append(np.abs(obs["rgb"]["CAM_FRONT"].astype(int) - jpeg.astype(int)).mean())
+            sim.apply(plan(obs, info))
+        assert len(differences) >= 8 and max(differences) < 4.0  # the JPEG's own error
+        from navsim_wajepa.closed_loop.hd_score import score_episode
+
+        scores = score_episode(sim.frames, sim.obstacles_at_time, sim.drivable)
+        assert {k: scores[k] for k in ("nc", "dac", "ttc", "c", "rc", "hdscore")} == \
+            {"nc": 1.0, "dac": 1.0, "ttc": 1.0, "c": 1.0, "rc": 1.0, "hdscore": 1.0}, sim.spec.name
+
+
+def test_the_experts_plans_through_the_controller_score_above_095_and_constant_velocity_lower(world, tmp_path):
+    from navsim_wajepa.closed_loop.drive import cv_planner
+
+    expert, cv = [], []
+    for which in (PEDESTRIAN, RED_LIGHT, OBSTACLE):
+        spec = _episode(world, which)
+        for planner, scores in ((expert_planner, expert), (lambda sim: cv_planner, cv)):
+            sim = WorldSim(world, spec, image_size=(36, 64))
+            record = run_episode(sim, tmp_path / f"{len(scores)}{spec.name}", planner=planner(sim))
+            scores.append(record.get("hdscore", 0.0))
+    assert min(expert) >= 0.95, expert
+    assert np.mean(cv) < np.mean(expert) - 0.2, (cv, expert)
+
+
+def test_hugsims_frame_metrics_on_hand_made_plans():
+    straight = planned_poses((0.0, 0.0, 0.0), np.stack([np.arange(1, 9) * 5.0, np.zeros(8)], axis=1))
+    assert straight.shape == (8, 3) and np.allclose(straight[:, 2], 0.0)  # the last waypoint is not scored
+    assert comfort(straight) == 1.0
+    stop = planned_poses((0.0, 0.0, 0.0), np.stack([np.r_[5.0, 10.0, 10.5, 10.5, 10.5, 10.5, 10.5, 10.5], np.zeros(8)], axis=1))
+    assert comfort(stop) == 0.0  # 10 m/s to 1 m/s in 0.5 s
+    from shapely.geometry import box
+
+    road = box(-10, -2, 100, 2)
+    assert drivable_area_compliance(straight, road) == 1.0
+    half_off = straight.copy()
+    half_off[:, 1] += 1.5  # the left half of the footprint off the road
+    assert drivable_area_compliance(half_off, road) == 0.5
+    assert drivable_area_compliance(straight + [0, 10, 0], road) == 0.0
+    assert frame_pdms(1, 1, 1, 1) == 1.0 and frame_pdms(1, 1, 0, 1) == pytest.approx(2 / 7)
+    assert frame_pdms(0, 1, 1, 1) == 0.0
+    creeping = planned_poses((0.0, 0.0, 0.3), np.array([[0.0, 0.0]] * 3 + [[0.5 * k, 0.0] for k in range(1, 6)]))
+    assert np.allclose(creeping[1:3, 2], 0.3) and creeping[3, 2] == 0.0  # standing segments keep the yaw before them, not atan2(0, 0)
+
+
+def test_an_episode_spec_names_the_folder_hugsim_would_write():
+    spec = EpisodeSpec("cl_a", "synthetic_cl_a_s9_0001", 3, 16, "obstacle", ("obstacle",))
+    assert spec.name == "synthetic_cl_a_s9_0001-f003_easy_00"
