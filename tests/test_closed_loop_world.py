@@ -22,7 +22,14 @@ from navsim_wajepa.closed_loop.world_sim import (
     log_world,
     split_episodes,
 )
-from tests._closed_loop_world import OBSTACLE, PEDESTRIAN, RED_LIGHT, log_name, write_closed_loop_world
+from tests._closed_loop_world import (
+    FOLLOWED,
+    OBSTACLE,
+    PEDESTRIAN,
+    RED_LIGHT,
+    log_name,
+    write_closed_loop_world,
+)
 
 WINDOW_S = 8.0
 
@@ -153,6 +160,34 @@ def test_driving_into_the_stopped_truck_collides_at_the_step_its_box_is_first_re
     assert touches(hit[0]) and not any(touches(i) for i in range(hit[0]))
 
 
+def _brake_to_a_stop(obs, info):
+    """Brake at 3 m/s^2 to a stop, straight ahead."""
+    t = 0.5 * np.arange(1, 9)
+    v = float(info["ego_velo"])
+    return np.stack([np.zeros(8), np.where(t < v / 3, v * t - 1.5 * t * t, v * v / 6)], axis=1)
+
+
+def test_a_replayed_follower_runs_into_an_ego_that_stops_and_a_reactive_one_stops_behind_it(world, tmp_path):
+    spec = _episode(world, FOLLOWED)
+    replayed = WorldSim(world, spec, image_size=(36, 64))
+    record = run_episode(replayed, tmp_path / "replay", planner=_brake_to_a_stop)
+    assert record["end"] == "collision"
+    x, y, yaw = replayed.state.x, replayed.state.y, replayed.state.yaw
+    footprint = ego_polygon(x, y, yaw)
+    hit = [i for i, p in replayed.agents.polygons(replayed.sizes) if p.intersects(footprint)]
+    rel = [math.cos(yaw) * (replayed.agents.xy[i, 0] - x) + math.sin(yaw) * (replayed.agents.xy[i, 1] - y) for i in hit]
+    assert hit and min(rel) < 0 and replayed.tracks[hit[int(np.argmin(rel))]].name == "vehicle"  # from behind
+    reactive = WorldSim(world, spec, image_size=(36, 64), reactive=True)
+    record = run_episode(reactive, tmp_path / "reactive", planner=_brake_to_a_stop)
+    assert record["end"] == "time limit" and not record["collision"]
+    follower = hit[int(np.argmin(rel))]
+    x, y, yaw = reactive.state.x, reactive.state.y, reactive.state.yaw
+    behind = math.cos(yaw) * (reactive.agents.xy[follower, 0] - x) + math.sin(yaw) * (reactive.agents.xy[follower, 1] - y)
+    logged = reactive.replay_at(reactive.step_index * 0.25)
+    assert behind < -4.0  # it is still behind the ego, held back by it
+    assert reactive.agents.speed[follower] < logged.speed[follower] - 1.0
+
+
 def test_on_the_logs_own_poses_the_cameras_show_the_logs_frames_and_every_metric_is_perfect(world, tmp_path):
     from PIL import Image
 
@@ -214,3 +249,18 @@ def test_hugsims_frame_metrics_on_hand_made_plans():
 def test_an_episode_spec_names_the_folder_hugsim_would_write():
     spec = EpisodeSpec("cl_a", "synthetic_cl_a_s9_0001", 3, 16, "obstacle", ("obstacle",))
     assert spec.name == "synthetic_cl_a_s9_0001-f003_easy_00"
+
+
+def test_a_chosen_episode_gets_a_gif_of_the_front_camera_beside_the_birds_eye_view(world, tmp_path):
+    from PIL import Image
+
+    from navsim_wajepa.closed_loop.drive import PlannerSpec, run_closed_loop
+
+    spec = _episode(world, RED_LIGHT)
+    summary = run_closed_loop(tmp_path, world, spec.split, [PlannerSpec("expert", kind="expert")], [spec],
+                              progress=False, image_size=(36, 64), picture_tags=["red_light", "obstacle"])
+    record = json.loads((tmp_path / "results" / "synthetic_expert" / spec.name / "episode.json").read_text())
+    with Image.open(tmp_path / "pictures" / "expert" / f"{spec.name}.gif") as gif:
+        assert gif.n_frames == record["steps"] and gif.size[1] == 240 and gif.size[0] > 240
+    assert summary["runs"]["expert"]["groups"]["red_light"]["n"] == 1
+    assert "| expert (1 run) |" in (tmp_path / "closed_loop.md").read_text()

@@ -7,7 +7,9 @@ writes, under ``--out``:
 - ``results/synthetic_<planner>/<scene>_easy_00/``: per episode HUGSIM's ``eval.json`` (when scored),
   ``episode.json`` (how it ended), ``output.txt`` (the client's log);
 - ``closed_loop.md`` and ``closed_loop.json``: HD-Score and its sub-metrics per planner, overall and per
-  situation tag, with 95% t-intervals over training seeds, and ``wajepa hugsim-stats``' tables.
+  situation tag, with 95% t-intervals over training seeds, and ``wajepa hugsim-stats``' tables;
+- ``pictures/<planner>/<episode>.gif``: the front camera beside a bird's-eye view, for the first episode of
+  each ``--pictures`` tag (drawn when the episode runs).
 
 Planners: ``expert`` (the log's own future, through the controller: the reference), ``cv`` (NAVSIM's
 constant velocity: the current speed, straight ahead), both in the simulator's process; and every
@@ -135,10 +137,22 @@ def episode_done(folder: Path) -> bool:
     return status == "failed" or (status == "scored" and (folder / "eval.json").is_file())
 
 
+def picture_episodes(planners: Sequence[PlannerSpec], episodes: Sequence[EpisodeSpec], tags: Sequence[str]):
+    """(planner label, episode name) of the GIFs to draw: the first episode of each of ``tags``, for every
+    planner's first training seed."""
+    first_seed: Dict[str, PlannerSpec] = {}
+    for p in planners:
+        first_seed.setdefault(p.key, p)
+    chosen = [next(e for e in episodes if e.tag == tag) for tag in tags if any(e.tag == tag for e in episodes)]
+    return {(p.label, e.name) for p in first_seed.values() for e in chosen}
+
+
 def run_closed_loop(out: Path, root: Path, split: str, planners: Sequence[PlannerSpec], episodes: Sequence[EpisodeSpec],
                     reactive: bool = False, image_size=HUGSIM_SIZE, progress: bool = True, threads: int = 1,
-                    timeout: float = 100.0) -> Dict[str, Any]:
-    """Every planner through every episode (resuming), then the tables; returns the summary."""
+                    timeout: float = 100.0, picture_tags: Sequence[str] = ()) -> Dict[str, Any]:
+    """Every planner through every episode (resuming), then the tables; returns the summary. The first
+    episode of each of ``picture_tags`` gets a GIF per planner (``pictures/<planner>/<episode>.gif``)."""
+    from .pictures import episode_gif
     from .serve import expert_planner, run_episode
 
     out = Path(out)
@@ -151,15 +165,19 @@ def run_closed_loop(out: Path, root: Path, split: str, planners: Sequence[Planne
             if not episode_done(out / "results" / f"{DATASET}_{p.label}" / e.name)]
     bar = _progress(len(planners) * len(episodes), len(planners) * len(episodes) - len(todo), progress)
     started = time.time()
+    pictures = picture_episodes(planners, episodes, picture_tags)
     for p, e in todo:
         folder = out / "results" / f"{DATASET}_{p.label}" / e.name
         sim = worlds.sim(e, reactive, image_size)
+        sim.record_front = (p.label, e.name) in pictures
         if p.kind == "expert":
             run_episode(sim, folder, planner=expert_planner(sim))
         elif p.kind == "cv":
             run_episode(sim, folder, planner=cv_planner)
         else:
             run_episode(sim, folder, client_argv=["sh", str(CLIENT_SCRIPT)], env=client_env(p, threads), timeout=timeout)
+        if sim.record_front and sim.frames:
+            episode_gif(sim, sim.front_images, out / "pictures" / p.label / f"{e.name}.gif")
         if bar is not None:
             bar.update(1)
     if bar is not None:
@@ -304,6 +322,8 @@ def run_cli(argv: Optional[List[str]] = None) -> int:
     parser.add_argument("--episodes", type=int, default=None, help="at most this many episodes (spread over the split)")
     parser.add_argument("--quick", action="store_true", help="2 episodes (a smoke run)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads of a client (default 1)")
+    parser.add_argument("--pictures", default="red_light,obstacle,pedestrian,lead_vehicle", metavar="TAGS",
+                        help="a GIF of the first episode of each of these tags, per planner ('' for none)")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     try:
@@ -326,7 +346,8 @@ def run_cli(argv: Optional[List[str]] = None) -> int:
         print(f"wajepa closed-loop run: error: {error}", file=sys.stderr)
         return 2
     summary = run_closed_loop(args.out, root, split, planners, episodes, reactive=args.reactive,
-                              progress=not args.no_progress, threads=args.threads)
+                              progress=not args.no_progress, threads=args.threads,
+                              picture_tags=[t for t in args.pictures.split(",") if t])
     print((args.out / "closed_loop.md").read_text())
     print(f"closed_loop.md, closed_loop.json and the episodes are in {args.out.resolve()} "
           f"({summary['wall_s']['this_run']} s for {summary['wall_s']['episodes_run']} episodes)")

@@ -216,6 +216,8 @@ class WorldSim:
 
         self.root, self.spec, self.reactive = Path(root), spec, bool(reactive)
         self.replay_ego = bool(replay_ego)  # a check of the simulator: the ego on the log's poses, no controller
+        self.record_front = False  # keep the front camera of every observation (pictures.episode_gif)
+        self.front_images: List[np.ndarray] = []
         self.world = world if world is not None else log_world(self.root, spec.split, spec.log_name)
         self.renderer = renderer
         self.image_size = image_size
@@ -444,6 +446,8 @@ class WorldSim:
         """HUGSIM's ``(obs, info)`` of the current step."""
         rgb = self.render()
         h, w = next(iter(rgb.values())).shape[:2]
+        if self.record_front:
+            self.front_images.append(rgb["CAM_FRONT"])
         obs = {"rgb": rgb, "semantic": {c: np.zeros((h, w), np.uint8) for c in rgb},
                "depth": {c: np.zeros((h, w), np.float32) for c in rgb}}
         ex, ey, eyaw = self.to_episode(self.state.x, self.state.y, self.state.yaw)
