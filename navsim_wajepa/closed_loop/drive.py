@@ -12,9 +12,10 @@ writes, under ``--out``:
   each ``--pictures`` tag (drawn when the episode runs).
 
 Planners: ``expert`` (the log's own future, through the controller: the reference), ``cv`` (NAVSIM's
-constant velocity: the current speed, straight ahead), both in the simulator's process; and every
-WA-JEPA checkpoint of a study folder (``--study``), each driven by the real ``scripts/hugsim_client.sh``
-launched per episode as HUGSIM launches it. A rerun resumes: an episode with its ``episode.json`` is not
+constant velocity: the current speed, straight ahead), and a study folder's (``--study``) ego-status MLP
+cells (``mlp.pt``, through the HUGSIM client's conversion of ``(obs, info)`` to NAVSIM's ``AgentInput``),
+all in the simulator's process; and every WA-JEPA checkpoint of the study, each driven by the real
+``scripts/hugsim_client.sh`` launched per episode as HUGSIM launches it. A rerun resumes: an episode with its ``episode.json`` is not
 run again. A client that crashes costs its episode, which is recorded as failed (no ``eval.json``) and
 counts as 0 in the tables (HUGSIM's ``--missing zero``), never silently dropped.
 
@@ -50,7 +51,7 @@ class PlannerSpec:
 
     key: str
     seed: Optional[int] = None
-    kind: str = "client"  # expert | cv | client
+    kind: str = "client"  # expert | cv | mlp (a study's MLP cell, in-process) | client (WA-JEPA, launched)
     checkpoint: Optional[str] = None
     overrides: Tuple[str, ...] = ()
     agent_config: str = "wa_jepa_agent_tiny"
@@ -64,6 +65,53 @@ def cv_planner(obs: Dict[str, Any], info: Dict[str, Any]) -> np.ndarray:
     """NAVSIM's constant velocity: ``pose_i = ((i + 1) 0.5 s |v|, 0)``, as HUGSIM's (right, forward)."""
     forward = float(info["ego_velo"]) * PLAN_DT * np.arange(1, 9)
     return np.stack([np.zeros(8), forward], axis=1)
+
+
+class StudyMLPAgent:
+    """A study's ego-status MLP cell (``mlp.pt``) as a NAVSIM agent: ``compute_trajectory`` from the ego
+    status (and the history poses, for ``status+history``), the features the study trained it on."""
+
+    def __init__(self, path: Path):
+        import torch
+
+        from ..eval.baselines import EgoStatusMLP
+
+        try:
+            payload = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as error:  # noqa: BLE001 - named, whatever torch raises on a bad file
+            raise WorldSimError(f"MLP weights {path}: could not be read ({type(error).__name__}: {error})") from None
+        missing = {"state_dict", "inputs", "hidden", "state_dim", "num_poses"} - set(payload if isinstance(payload, dict) else ())
+        if missing or payload["inputs"] not in ("status", "status+history"):
+            raise WorldSimError(f"MLP weights {path}: not a study MLP cell's mlp.pt (missing {sorted(missing)} or "
+                                f"inputs {payload.get('inputs') if isinstance(payload, dict) else None!r})")
+        self.inputs = payload["inputs"]
+        self.mlp = EgoStatusMLP(hidden=payload["hidden"], num_poses=payload["num_poses"], state_dim=payload["state_dim"])
+        self.mlp.load_state_dict(payload["state_dict"])
+        self.mlp.eval()
+
+    def compute_trajectory(self, agent_input):
+        import torch
+
+        from ..agent.features import ego_state_vector, history_poses
+
+        x = ego_state_vector(agent_input.ego_statuses[-1])
+        if self.inputs == "status+history":
+            x = np.concatenate([x, history_poses(agent_input, len(agent_input.ego_statuses)).reshape(-1)])
+        with torch.no_grad():
+            poses = self.mlp(torch.from_numpy(x.astype(np.float32))[None])[0].double().numpy()
+        return _Trajectory(poses)
+
+
+@dataclass
+class _Trajectory:
+    poses: np.ndarray
+
+
+def mlp_planner(path: Path):
+    """An in-process planner of a study MLP cell, through the HUGSIM client's conversion (``HugsimPlanner``)."""
+    from .hugsim import HugsimPlanner
+
+    return HugsimPlanner(StudyMLPAgent(path)).step
 
 
 def study_planners(study: Path) -> Tuple[Path, str, List[PlannerSpec]]:
@@ -82,9 +130,17 @@ def study_planners(study: Path) -> Tuple[Path, str, List[PlannerSpec]]:
         if key in agent:
             base.append(f"config.{key}={agent[key]}")
     base += [f"+config.encoder_overrides.{k}={v}" for k, v in (agent.get("encoder_overrides") or {}).items()]
+    from ..study.protocol import PLANNER_KEYS
+    from ..study.run import MLP_WEIGHTS
+
     specs = []
-    for key in settings["planners"]:
+    for key in [k for k in PLANNER_KEYS if (study / "runs" / k).is_dir()]:
         p = study_planner(key)
+        if p.kind == "mlp":
+            for seed_dir in sorted((study / "runs" / key).glob("seed_*")):
+                if (seed_dir / MLP_WEIGHTS).is_file():
+                    specs.append(PlannerSpec(key, int(seed_dir.name.split("_")[1]), "mlp", str(seed_dir / MLP_WEIGHTS)))
+            continue
         if p.kind != "wajepa":
             continue
         switches = [f"config.{k}={json.dumps(v) if isinstance(v, bool) else v}" for k, v in p.agent.items()]
@@ -174,6 +230,8 @@ def run_closed_loop(out: Path, root: Path, split: str, planners: Sequence[Planne
             run_episode(sim, folder, planner=expert_planner(sim))
         elif p.kind == "cv":
             run_episode(sim, folder, planner=cv_planner)
+        elif p.kind == "mlp":
+            run_episode(sim, folder, planner=mlp_planner(Path(p.checkpoint)))
         else:
             run_episode(sim, folder, client_argv=["sh", str(CLIENT_SCRIPT)], env=client_env(p, threads), timeout=timeout)
         if sim.record_front and sim.frames:

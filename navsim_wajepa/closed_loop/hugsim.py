@@ -96,14 +96,18 @@ def _camera_image(obs: Dict[str, Any], name: str) -> np.ndarray:
 
 
 class HugsimPlanner:
-    """WA-JEPA planning for one HUGSIM episode at a time (``reset`` between episodes)."""
+    """Planning for one HUGSIM episode at a time (``reset`` between episodes): WA-JEPA (its batched
+    sampling, one seed per step), or any NAVSIM agent through its ``compute_trajectory`` (an agent without
+    a ``config`` is given 4 history frames and no cameras)."""
 
     def __init__(self, agent, command: str = "ground_truth", seed: int = 0):
         if command not in COMMANDS:
             raise ValueError(f"command must be one of {COMMANDS}, got {command!r}")
         self.agent, self.command, self.seed = agent, command, int(seed)
-        self.history_frames = int(agent.config.history_frames)
-        missing = [c for c in agent.config.cameras if c not in HUGSIM_TO_NAVSIM_CAMERAS.values()]
+        config = getattr(agent, "config", None)
+        self.history_frames = int(getattr(config, "history_frames", 4))
+        self.cameras = tuple(getattr(config, "cameras", ()) or ())
+        missing = [c for c in self.cameras if c not in HUGSIM_TO_NAVSIM_CAMERAS.values()]
         if missing:
             raise ValueError(f"the agent uses cameras {missing}, which HUGSIM's rig does not map to")
         self._steps: Deque[Tuple[Dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray]] = deque(
@@ -125,7 +129,7 @@ class HugsimPlanner:
         if not (np.isfinite(speed) and np.isfinite(accel)):
             raise HugsimInputError(f"info['ego_velo'] and info['accelerate'] must be finite, got {speed}, {accel}")
         images = {HUGSIM_TO_NAVSIM_CAMERAS[h]: _camera_image(obs, h) for h in HUGSIM_TO_NAVSIM_CAMERAS
-                  if HUGSIM_TO_NAVSIM_CAMERAS[h] in self.agent.config.cameras}
+                  if HUGSIM_TO_NAVSIM_CAMERAS[h] in self.cameras}
         pose = np.array([box[0], box[1], box[6]])
         self._steps.append((images, pose, np.array([speed, 0.0], dtype=np.float32),
                             np.array([accel, 0.0], dtype=np.float32)))
@@ -166,11 +170,14 @@ class HugsimPlanner:
         self._record(obs, info)
         command = navsim_command(info["command"], self.command)
         agent_input = self.agent_input(command)
-        features = {}
-        for builder in self.agent.get_feature_builders():
-            features.update(builder.compute_features(agent_input))
-        batch = {k: v.unsqueeze(0) for k, v in features.items()}
-        poses = self.agent.sample_trajectories(batch, [self.seed + self.step_count])[0, 0].float().cpu().numpy()
+        if hasattr(self.agent, "sample_trajectories"):
+            features = {}
+            for builder in self.agent.get_feature_builders():
+                features.update(builder.compute_features(agent_input))
+            batch = {k: v.unsqueeze(0) for k, v in features.items()}
+            poses = self.agent.sample_trajectories(batch, [self.seed + self.step_count])[0, 0].float().cpu().numpy()
+        else:  # any NAVSIM agent
+            poses = np.asarray(self.agent.compute_trajectory(agent_input).poses, dtype=np.float64)
         self.step_count += 1
         plan = to_hugsim_plan(poses)
         if plan.shape != (8, 2) or not np.isfinite(plan).all():

@@ -159,6 +159,22 @@ def run_stage1(root: Path, out: Path, settings: StudySettings, overrides: Dict[s
     return {**run_pretrain(cfg, extra_callbacks=[recorder]), "curve": recorder.points}
 
 
+MLP_WEIGHTS = "mlp.pt"
+
+
+def save_mlp(mlp, inputs: str, path: Path) -> None:
+    """An MLP cell's weights (``torch.load(..., weights_only=True)`` reads them): the state dict, its inputs
+    (``status`` or ``status+history``) and its shape."""
+    from ..fileio import atomic_path
+
+    first = mlp.net[0]
+    payload = {"state_dict": mlp.state_dict(), "inputs": inputs, "hidden": int(first.out_features),
+               "state_dim": int(first.in_features), "num_poses": int(mlp.num_poses)}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
+
+
 def stage1_config(root: Path, out: Path, settings: StudySettings, overrides: Dict[str, Any], seed: int):
     """The composed ``wajepa pretrain`` config of one Stage-1 cell."""
     a = settings.agent
@@ -383,6 +399,7 @@ class StudyRunner:
             mlp = train_ego_mlp(inputs(self.train_inputs), self.train_inputs["trajectory"], steps=s.mlp_steps, hidden=512,
                                 seed=seed, batch_size=s.mlp_batch_size, at_steps=s.mlp_curve,
                                 on_step=lambda step, m: curve.append({"step": step, "groups": self._groups_of(predict(m))}))
+            save_mlp(mlp, p.mlp_inputs, folder / MLP_WEIGHTS)  # for the closed loop (``wajepa closed-loop run``)
             return predict(mlp), curve, []
         pl.seed_everything(seed, workers=True)  # the agent's initial weights depend on this cell's seed alone
         agent = WAJEPAAgent(SAMPLING, agent_config(s, p, self.stats, stage1_checkpoint))
