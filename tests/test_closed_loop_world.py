@@ -237,8 +237,10 @@ def test_hugsims_frame_metrics_on_hand_made_plans():
     road = box(-10, -2, 100, 2)
     assert drivable_area_compliance(straight, road) == 1.0
     half_off = straight.copy()
-    half_off[:, 1] += 1.5  # the left half of the footprint off the road
-    assert drivable_area_compliance(half_off, road) == 0.5
+    half_off[:, 1] += 1.5  # the left half of the footprint off the road: 2 of 4 cells, not below 0.5
+    assert drivable_area_compliance(half_off, road) == 1.0
+    corner = straight[:1] + [0, 1.5, 0.6]  # turned towards the kerb: 3 of its 4 cells off the road
+    assert drivable_area_compliance(corner, road) == 0.0
     assert drivable_area_compliance(straight + [0, 10, 0], road) == 0.0
     assert frame_pdms(1, 1, 1, 1) == 1.0 and frame_pdms(1, 1, 0, 1) == pytest.approx(2 / 7)
     assert frame_pdms(0, 1, 1, 1) == 0.0
@@ -264,3 +266,38 @@ def test_a_chosen_episode_gets_a_gif_of_the_front_camera_beside_the_birds_eye_vi
         assert gif.n_frames == record["steps"] and gif.size[1] == 240 and gif.size[0] > 240
     assert summary["runs"]["expert"]["groups"]["red_light"]["n"] == 1
     assert "| expert (1 run) |" in (tmp_path / "closed_loop.md").read_text()
+
+
+def test_a_study_folder_gives_its_wajepa_checkpoints_and_mlp_cells_as_planners(world, tmp_path):
+    import torch
+
+    from navsim_wajepa.closed_loop.drive import StudyMLPAgent, mlp_planner, study_planners
+    from navsim_wajepa.eval.baselines import EgoStatusMLP
+    from navsim_wajepa.study.protocol import StudySettings
+    from navsim_wajepa.study.run import save_mlp
+
+    settings = StudySettings.quick().to_dict()
+    (tmp_path / "results.json").write_text(json.dumps({"settings": settings}))
+    torch.manual_seed(0)
+    mlp = EgoStatusMLP(hidden=16, state_dim=8 + 4 * 3)
+    save_mlp(mlp, "status+history", tmp_path / "runs" / "ego_history_mlp" / "seed_1" / "mlp.pt")
+    (tmp_path / "runs" / "blind" / "seed_0" / "checkpoints").mkdir(parents=True)
+    (tmp_path / "runs" / "blind" / "seed_0" / "checkpoints" / "epoch=1-step=60.ckpt").write_bytes(b"")
+    root, split, specs = study_planners(tmp_path)
+    assert root == tmp_path / "world" and split == "study_test"
+    by_label = {s.label: s for s in specs}
+    assert set(by_label) == {"ego_history_mlp-seed1", "blind-seed0"}
+    assert by_label["ego_history_mlp-seed1"].kind == "mlp"
+    blind = by_label["blind-seed0"]
+    assert blind.kind == "client" and "config.blind=true" in blind.overrides
+    assert f"config.image_size=[{settings['image_size'][0]},{settings['image_size'][1]}]" in blind.overrides
+    # the MLP plans from the ego status and history the client builds, as the study trained it
+    sim = WorldSim(world, _episode(world, PEDESTRIAN), image_size=(36, 64))
+    obs, info = sim.observation()
+    plan = mlp_planner(tmp_path / "runs" / "ego_history_mlp" / "seed_1" / "mlp.pt")(obs, info)
+    agent = StudyMLPAgent(tmp_path / "runs" / "ego_history_mlp" / "seed_1" / "mlp.pt")
+    assert plan.shape == (8, 2) and np.isfinite(plan).all()
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(WorldSimError, match="could not be read"):
+        StudyMLPAgent(tmp_path / "bad.pt")
+    assert agent.inputs == "status+history"

@@ -224,7 +224,8 @@ def run_closed_loop(out: Path, root: Path, split: str, planners: Sequence[Planne
     pictures = picture_episodes(planners, episodes, picture_tags)
     for p, e in todo:
         folder = out / "results" / f"{DATASET}_{p.label}" / e.name
-        sim = worlds.sim(e, reactive, image_size)
+        # a launched client gets HUGSIM's 450 x 800 cameras; the in-process planners do not look at them
+        sim = worlds.sim(e, reactive, image_size if p.kind == "client" else None)
         sim.record_front = (p.label, e.name) in pictures
         if p.kind == "expert":
             run_episode(sim, folder, planner=expert_planner(sim))
@@ -447,9 +448,14 @@ def serve_cli(argv: Optional[List[str]] = None) -> int:
 def closed_loop_cli(argv: Optional[List[str]] = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     commands = {"run": run_cli, "serve": serve_cli}
+    usage = ("usage: wajepa closed-loop {run,serve} [--help]\n\n"
+             "  run    every planner through every episode of a split (--out: the results folder)\n"
+             "  serve  the simulator of one episode, for a HUGSIM client")
+    if argv[:1] in (["-h"], ["--help"]):
+        print(usage)
+        return 0
     if not argv or argv[0] not in commands:
-        print("usage: wajepa closed-loop {run,serve} [--help]\n  run    every planner through every episode of a split\n"
-              "  serve  the simulator of one episode, for a HUGSIM client", file=sys.stderr)
+        print(usage, file=sys.stderr)
         return 2
     return commands[argv[0]](argv[1:])
 

@@ -90,9 +90,16 @@ def _doctor(tmp: Path):  # no input files: --json at a pickle it must not replac
     return ["--json", str(other)], other
 
 
+def _closed_loop(tmp: Path):  # the world folder as the results folder
+    world = tmp / "world"
+    (world / "synthetic_world" / "cl").mkdir(parents=True)
+    return ["run", "--world", str(world), "--split", "cl", "--planners", "cv", "--out", str(world)], world
+
+
 ROWS: Dict[str, Row] = {
     "stats": _stats, "action-stats": _action_stats, "profile": _profile, "make-world": _make_world,
     "score": _score, "demo": _demo, "study": _study, "pretrain": _pretrain, "doctor": _doctor,
+    "closed-loop": _closed_loop,
 }
 
 
