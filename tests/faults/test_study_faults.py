@@ -47,6 +47,14 @@ ROWS = [
     (["--stage1-curve", "10,31"], "beyond the budget"),  # --quick's Stage-1 budget is 30 steps
     (["--stage1-only", "--planners", "cv,ego_mlp"], "--stage1-only"),  # nothing with a Stage 1 to run
     (["--stage1-only", "--planners", "wajepa", "--pdms"], "--stage1-only"),  # no planner to score
+    (["--set", "agent.no_such_field=1"], "agent.no_such_field is not a setting"),
+    (["--set", "model.depth=2"], "got group 'model'"),
+    (["--set", "agent.image_size=[16,32]"], "not settable here"),
+    (["--set", "agent.lr_encoder=fast"], "is a number"),
+    (["--set", "agent.lr_encoder"], "expected agent.KEY=VALUE"),
+    (["--set", "agent.encoder_overrides.patch_size=5"], "patch_size must be a positive integer dividing"),
+    (["--set", "agent.future_objective=diffusion"], "future_objective must be one of"),
+    (["--set", "stage1_optim.lr_encoder=[1"], "is not YAML"),
 ]
 
 
@@ -56,6 +64,18 @@ def test_bad_study_options_exit_2_naming_the_option_and_touch_nothing(tmp_path, 
     code, err = _run(["--quick", "--out", out, "--no-progress", *argv], capsys)
     assert code == 2 and named in err and "Traceback" not in err
     assert not out.exists()
+
+
+def test_set_changes_the_shared_toy_configuration_and_stage1_builds_the_same_encoder(tmp_path):
+    from navsim_wajepa.study.main import apply_setting
+    from navsim_wajepa.study.run import stage1_config
+
+    settings = apply_setting(StudySettings.quick(), "agent.encoder_overrides.patch_size=8")
+    settings = apply_setting(settings, "stage1_optim.lr_encoder=3e-3")
+    assert settings.agent["encoder_overrides"] == {"patch_size": 8} and settings.stage1_optim["lr_encoder"] == 0.003
+    assert StudySettings.quick().agent.get("encoder_overrides") in (None, {})  # the default is untouched
+    cfg = stage1_config(tmp_path / "world", tmp_path / "out", settings, {}, seed=0)
+    assert dict(cfg.model.encoder_overrides) == {"patch_size": 8} and cfg.optim.lr_encoder == 0.003
 
 
 def test_an_out_path_that_is_a_file_is_refused_and_the_file_kept(tmp_path, capsys):
