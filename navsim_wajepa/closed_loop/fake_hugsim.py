@@ -17,16 +17,13 @@ controller or scorer.
 from __future__ import annotations
 
 import math
-import os
-import pickle
 import subprocess
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ..fileio import DATA_CLASSES, loads_pickle
-from .pipes import read_message, write_message
+from .pipes import SimulatorPipes
 
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
 HEIGHT, WIDTH = 450, 800
@@ -55,13 +52,12 @@ def cam_params() -> Dict[str, Dict[str, Any]]:
     return out
 
 
-class FakeHugsim:
+class FakeHugsim(SimulatorPipes):
     """One episode of the protocol on the CPU (see the module docstring)."""
 
     def __init__(self, episode_dir: Path, data_type: str = "nuscenes", command: int = 2, seed: int = 0,
                  client: Optional[subprocess.Popen] = None, timeout: Optional[float] = None):
-        self.dir = Path(episode_dir)
-        self.dir.mkdir(parents=True, exist_ok=True)
+        super().__init__(episode_dir, client, timeout)
         self.data_type, self.command = data_type, int(command)
         self.rng = np.random.default_rng(seed)
         self.x = self.y = self.yaw = 0.0  # IMU-style world: x forward, y left, yaw counter-clockwise
@@ -69,15 +65,6 @@ class FakeHugsim:
         self.time = 0.0
         self.step_index = 0
         self.params = cam_params()
-        self.plans: List[Optional[np.ndarray]] = []
-        # a client that exited (or never opened its pipes) is a PeerGoneError, not a wait forever
-        self.alive = (lambda: client.poll() is None) if client is not None else (lambda: True)
-        self.timeout = timeout
-        for name in ("obs_pipe", "plan_pipe"):
-            try:
-                os.mkfifo(self.dir / name)
-            except FileExistsError:  # made by the client, which may start first
-                pass
 
     def _image(self, camera: str) -> np.ndarray:
         if "BACK" in camera and self.data_type in ("waymo", "kitti360"):
@@ -123,18 +110,13 @@ class FakeHugsim:
 
     def exchange(self) -> Optional[np.ndarray]:
         """One step: send (obs, info), read the plan, check it, apply it."""
-        write_message(self.dir / "obs_pipe", pickle.dumps(self.observation()), self.alive, self.timeout)
-        plan = loads_pickle(read_message(self.dir / "plan_pipe", self.alive, self.timeout), DATA_CLASSES,
-                            source=str(self.dir / "plan_pipe"))
-        self.plans.append(plan)
+        self.send(self.observation())
+        plan = self.receive_plan()
         self.step_index += 1
         if plan is not None:
             check_plan(plan)
             self.apply(plan)
         return plan
-
-    def send_done(self) -> None:
-        write_message(self.dir / "obs_pipe", pickle.dumps("Done"), self.alive, self.timeout)
 
 
 def check_plan(plan: Any) -> None:

@@ -28,7 +28,7 @@ One difference in the bookkeeping: HUGSIM scores a frame's plan against the pose
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, Dict, List, Optional, Sequence
+from typing import Any, Callable, Dict, List, Sequence
 
 import numpy as np
 
@@ -138,11 +138,9 @@ def hd_score(details: Dict[str, Dict[str, float]], max_rc: float) -> Dict[str, A
     return {**means, "rc": rc, "hdscore": means["pdms"] * rc, "details": details}
 
 
-def score_episode(frames: Sequence[Any], obstacles_at_time: Callable[[float], List[Any]], drivable,
-                  time_key: Optional[Callable[[float], str]] = None) -> Dict[str, Any]:
-    """``eval.json`` of recorded ``frames`` (``world_sim.Frame``); ``obstacles_at_time(t)`` gives the
-    obstacle polygons at episode time ``t``."""
-    key = time_key or (lambda t: repr(float(t)))
+def score_episode(frames: Sequence[Any], obstacles_at_time: Callable[[float], List[Any]], drivable) -> Dict[str, Any]:
+    """``eval.json`` of recorded ``frames`` (``world_sim.Frame``), the frames keyed by their time stamp;
+    ``obstacles_at_time(t)`` gives the obstacle polygons at episode time ``t``."""
     details = {}
     for frame in frames:
         if frame.plan_xy is None:
@@ -156,7 +154,7 @@ def score_episode(frames: Sequence[Any], obstacles_at_time: Callable[[float], Li
         dac = drivable_area_compliance(poses, drivable)
         ttc = time_to_collision(poses, obstacles_at)
         c = comfort(poses)
-        details[key(frame.time_s)] = {"nc": nc, "dac": dac, "ttc": ttc, "c": c, "pdms": frame_pdms(nc, dac, ttc, c)}
+        details[repr(float(frame.time_s))] = {"nc": nc, "dac": dac, "ttc": ttc, "c": c, "pdms": frame_pdms(nc, dac, ttc, c)}
     return hd_score(details, max((f.rc for f in frames), default=0.0))
 
 

@@ -41,7 +41,7 @@ import numpy as np
 import torch
 
 from ..fileio import DATA_CLASSES, loads_pickle
-from .pipes import PeerGoneError, parent_alive, read_message, write_message
+from .pipes import PeerGoneError, make_fifos, parent_alive, read_message, write_message
 
 HUGSIM_TO_NAVSIM_CAMERAS: Dict[str, str] = {
     "CAM_FRONT_LEFT": "cam_l0", "CAM_FRONT": "cam_f0", "CAM_FRONT_RIGHT": "cam_r0", "CAM_BACK": "cam_b0",
@@ -188,13 +188,6 @@ class HugsimPlanner:
 # ------------------------------------------------------------------------------------- transport
 
 
-def _fifo(path: Path) -> None:
-    try:
-        os.mkfifo(path)
-    except FileExistsError:  # made by the simulator (or an earlier episode)
-        pass
-
-
 def serve(planner: HugsimPlanner, episode_dir: Path, max_steps: Optional[int] = None,
           alive: Callable[[], bool] = lambda: True) -> int:
     """Answer HUGSIM over ``obs_pipe`` / ``plan_pipe`` in ``episode_dir`` until ``'Done'``; returns the
@@ -203,8 +196,7 @@ def serve(planner: HugsimPlanner, episode_dir: Path, max_steps: Optional[int] = 
     a ``PeerGoneError``, so the client exits instead of waiting forever as an orphan."""
     episode_dir = Path(episode_dir)
     obs_pipe, plan_pipe = episode_dir / "obs_pipe", episode_dir / "plan_pipe"
-    _fifo(obs_pipe)
-    _fifo(plan_pipe)
+    make_fifos(episode_dir)
     planner.reset()
     sent = 0
     while max_steps is None or sent < max_steps:
@@ -233,8 +225,7 @@ def answer_startup_failure(episode_dir: Path, alive: Callable[[], bool], timeout
     first observation, with ``None`` (HUGSIM then ends the episode), so that the simulator is not left
     waiting on a pipe nobody opens; the cause is in ``wajepa_client_errors.log``."""
     episode_dir = Path(episode_dir)
-    _fifo(episode_dir / "obs_pipe")
-    _fifo(episode_dir / "plan_pipe")
+    make_fifos(episode_dir)
     read_message(episode_dir / "obs_pipe", alive, timeout)
     write_message(episode_dir / "plan_pipe", pickle.dumps(None), alive, timeout)
 

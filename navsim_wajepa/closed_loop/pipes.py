@@ -8,10 +8,14 @@ from __future__ import annotations
 
 import errno
 import os
+import pickle
 import select
+import subprocess
 import time
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Any, Callable, List, Optional
+
+from ..fileio import DATA_CLASSES, loads_pickle
 
 POLL_S = 1.0
 
@@ -76,4 +80,39 @@ def parent_alive(parent_pid: int) -> Callable[[], bool]:
     return lambda: os.getppid() == parent_pid
 
 
-__all__ = ["PeerGoneError", "read_message", "write_message", "parent_alive"]
+def make_fifos(episode_dir: Path) -> None:
+    """HUGSIM's two pipes in an episode folder; either side makes them, whichever starts first."""
+    for name in ("obs_pipe", "plan_pipe"):
+        try:
+            os.mkfifo(Path(episode_dir) / name)
+        except FileExistsError:  # made by the other side (or an earlier episode)
+            pass
+
+
+class SimulatorPipes:
+    """The simulator's side of one episode: send ``(obs, info)`` on ``obs_pipe``, read the plan (data, never
+    code) from ``plan_pipe``, send ``'Done'``. A client that exited (or never opened its pipes) is a
+    ``PeerGoneError``, not a wait forever."""
+
+    def __init__(self, episode_dir: Path, client: Optional[subprocess.Popen] = None, timeout: Optional[float] = None):
+        self.dir = Path(episode_dir)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.plans: List[Any] = []
+        self.alive = (lambda: client.poll() is None) if client is not None else (lambda: True)
+        self.timeout = timeout
+        make_fifos(self.dir)
+
+    def send(self, message: Any) -> None:
+        write_message(self.dir / "obs_pipe", pickle.dumps(message), self.alive, self.timeout)
+
+    def receive_plan(self) -> Any:
+        plan = loads_pickle(read_message(self.dir / "plan_pipe", self.alive, self.timeout), DATA_CLASSES,
+                            source=str(self.dir / "plan_pipe"))
+        self.plans.append(plan)
+        return plan
+
+    def send_done(self) -> None:
+        self.send("Done")
+
+
+__all__ = ["PeerGoneError", "SimulatorPipes", "make_fifos", "read_message", "write_message", "parent_alive"]

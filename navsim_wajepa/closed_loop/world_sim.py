@@ -210,7 +210,7 @@ class WorldSim:
     """One closed-loop episode on the synthetic world (see the module docstring)."""
 
     def __init__(self, root: Path, spec: EpisodeSpec, world=None, renderer=None, reactive: bool = False,
-                 image_size: Optional[Tuple[int, int]] = HUGSIM_SIZE, slack_s: float = 5.0, replay_ego: bool = False):
+                 image_size: Optional[Tuple[int, int]] = HUGSIM_SIZE, replay_ego: bool = False):
         from ..world.network import STOP_LINE_SETBACK
         from ..world.traffic import SIM_DT, junction_events
 
@@ -293,7 +293,7 @@ class WorldSim:
     def _init_reactive(self) -> Dict[str, Any]:
         from ..world.geometry import cumulative_length
 
-        state = {}
+        state, index = {}, self.log_index(0.0)
         for i, track in enumerate(self.tracks):
             if track.name != "vehicle" or track.role in ("parked", "obstacle"):
                 continue
@@ -302,7 +302,6 @@ class WorldSim:
                 continue
             s_log = np.full(len(track.valid), np.nan)
             s_log[valid] = cumulative_length(track.xy[valid])
-            index = self.log_index(0.0)
             state[i] = {"s_log": s_log, "s": float(np.interp(index, valid, s_log[valid])), "v": None}
         return state
 
