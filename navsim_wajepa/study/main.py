@@ -144,6 +144,9 @@ def study_cli(argv: Optional[List[str]] = None) -> int:
     parser.add_argument("--curve", default=None, metavar="STEPS",
                         help="learning curve: held-out metrics at these Stage-2 steps, e.g. 250,500,1000,2000")
     parser.add_argument("--mlp-curve", default=None, metavar="STEPS", help="the MLPs' curve steps (default: --curve's)")
+    parser.add_argument("--curve-seeds", default=None, metavar="SEEDS",
+                        help="sampling seeds each curve point is measured with (default 0; the final evaluation uses "
+                             "every sampling seed)")
     parser.add_argument("--stage1-curve", default=None, metavar="STEPS",
                         help="Stage-1 curve: the Stage-1 loss on held-out clips at these Stage-1 steps")
     parser.add_argument("--stage1-only", action="store_true",
@@ -195,6 +198,8 @@ def study_cli(argv: Optional[List[str]] = None) -> int:
     settings = settings.with_overrides(planners=keys)
     if args.training_seeds:
         settings = settings.with_overrides(training_seeds=_integers(parser, "--training-seeds", args.training_seeds))
+    if args.curve_seeds:
+        settings = settings.with_overrides(curve_seeds=_integers(parser, "--curve-seeds", args.curve_seeds))
     if args.stage1_only and (args.pdms or not any(planner(k).stage1 is not None for k in keys)):
         parser.error("--stage1-only: runs no planner, so no --pdms; and needs a planner with a Stage 1 in --planners "
                      "(e.g. --planners wajepa)")
