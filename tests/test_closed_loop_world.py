@@ -99,31 +99,129 @@ def test_the_world_server_sends_what_the_fake_server_sends(world, tmp_path):
     assert set(second) == set(info) | {"rc", "collision"} and second["timestamp"] == 0.25
 
 
-def test_the_launched_hugsim_client_drives_the_world_and_exits_on_done(world, tmp_path, monkeypatch):
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    """A Stage-2 checkpoint of the tiny preset (weights moved off the adaLN-Zero start, so plans vary)."""
     import torch
     from hydra import compose, initialize_config_module
     from hydra.utils import instantiate
-
-    from navsim_wajepa.closed_loop.drive import CLIENT_SCRIPT
 
     with initialize_config_module("navsim_wajepa.agent_configs", version_base=None):
         cfg = compose(config_name="agent/wa_jepa_agent_tiny").agent
     cfg.trajectory_sampling._target_ = "navsim_wajepa.devkit.TrajectorySampling"
     torch.manual_seed(0)
     agent = instantiate(cfg)
-    checkpoint = tmp_path / "tiny.ckpt"
-    torch.save({"state_dict": {f"agent.{k}": v for k, v in agent.state_dict().items()}}, checkpoint)
-    env = dict(__import__("os").environ, WAJEPA_CHECKPOINT=str(checkpoint), WAJEPA_AGENT_CONFIG="wa_jepa_agent_tiny",
-               WAJEPA_PYTHON=sys.executable, WAJEPA_DEVICE="cpu", OMP_NUM_THREADS="1")
+    with torch.no_grad():
+        for p in agent.parameters():
+            p.add_(0.02 * torch.randn_like(p))
+    path = tmp_path_factory.mktemp("client") / "tiny.ckpt"
+    torch.save({"state_dict": {f"agent.{k}": v for k, v in agent.state_dict().items()}}, path)
+    return path
+
+
+def _client_env(checkpoint):
+    import os
+
+    return dict(os.environ, WAJEPA_CHECKPOINT=str(checkpoint), WAJEPA_AGENT_CONFIG="wa_jepa_agent_tiny",
+                WAJEPA_PYTHON=sys.executable, WAJEPA_DEVICE="cpu", OMP_NUM_THREADS="1")
+
+
+# ---- the protocol suite: the same tests, with the same client, against the fake server and the world's
+
+
+def _server(kind, world, episode_dir, client):
+    """A simulator side of the pipes, and its ``observation()``: the fake server's or the world's."""
+    from navsim_wajepa.closed_loop.serve import WorldServer
+
+    if kind == "fake":
+        server = fake_hugsim.FakeHugsim(episode_dir, data_type="waymo", client=client, timeout=100.0)
+        return server, server.observation
+    # the ego on the log's poses, so that an untrained client's plans cannot end the episode within the suite
+    sim = WorldSim(world, _episode(world, PEDESTRIAN), replay_ego=True)
+    server = WorldServer(sim, episode_dir, client=client, timeout=100.0)
+    return server, server.sim.observation
+
+
+def _launch(episode_dir, checkpoint, log):
+    import subprocess
+
+    from navsim_wajepa.closed_loop.drive import CLIENT_SCRIPT
+
+    episode_dir.mkdir(parents=True, exist_ok=True)  # HUGSIM runs: zsh <script> <cuda id> <episode folder>
+    return subprocess.Popen(["sh", str(CLIENT_SCRIPT), "0", str(episode_dir)], stdout=log, stderr=log,
+                            env=_client_env(checkpoint))
+
+
+@pytest.mark.parametrize("kind", ["fake", "world"])
+def test_the_launched_client_answers_every_observation_with_a_plan_and_exits_on_done(kind, world, checkpoint, tmp_path):
+    episode = tmp_path / "scene-0001_easy_00"
+    episode.mkdir()
+    with open(episode / "output.txt", "w") as log:
+        process = _launch(episode, checkpoint, log)
+        try:
+            server, _ = _server(kind, world, episode, process)
+            plans = [server.exchange() for _ in range(12)]  # 12 steps: the history fills and moves on
+            server.send_done()
+            assert process.wait(timeout=100) == 0
+        finally:
+            if process.poll() is None:
+                process.kill()
+    output = (episode / "output.txt").read_text()
+    assert all(p is not None for p in plans), output[-3000:]
+    for plan in plans:
+        fake_hugsim.check_plan(plan)
+    assert "12 plans sent" in output
+
+
+@pytest.mark.parametrize("kind", ["fake", "world"])
+def test_an_internal_error_is_answered_with_none_and_the_client_keeps_serving(kind, world, checkpoint, tmp_path):
+    episode = tmp_path / "scene-0002_hard_00"
+    episode.mkdir()
+    with open(episode / "output.txt", "w") as log:
+        process = _launch(episode, checkpoint, log)
+        try:
+            server, observation = _server(kind, world, episode, process)
+            server.send(observation())
+            assert server.receive_plan() is not None
+            server.send((observation()[0], {"command": 2}))  # an info without ego_box
+            assert server.receive_plan() is None  # answered, not silent
+            server.send(observation())
+            assert server.receive_plan() is not None
+            server.send_done()
+            assert process.wait(timeout=100) == 0
+        finally:
+            if process.poll() is None:
+                process.kill()
+    assert "ego_box" in (episode / "wajepa_client_errors.log").read_text()
+
+
+def test_the_launched_client_drives_a_whole_episode_which_is_scored_in_hugsims_format(world, checkpoint, tmp_path):
+    from navsim_wajepa.closed_loop.drive import CLIENT_SCRIPT
+
     sim = WorldSim(world, _episode(world, PEDESTRIAN))
-    sim.time_limit = 2.0  # 8 exchanges are enough to show the protocol
-    record = run_episode(sim, tmp_path / "episode", client_argv=["sh", str(CLIENT_SCRIPT)], env=env)
+    sim.time_limit = 2.0  # 8 exchanges
+    record = run_episode(sim, tmp_path / "episode", client_argv=["sh", str(CLIENT_SCRIPT)], env=_client_env(checkpoint))
     log = (tmp_path / "episode" / "output.txt").read_text()
     assert record["status"] == "scored", (record, log[-3000:])
     assert record["steps"] >= 1 and f"{record['steps']} plans sent" in log
     scores = json.loads((tmp_path / "episode" / "eval.json").read_text())
     assert set(scores) == {"nc", "dac", "ttc", "c", "pdms", "rc", "hdscore", "details"}
     assert len(scores["details"]) == record["steps"]
+
+
+def test_any_navsim_agent_config_is_launched_as_a_hugsim_client_with_the_cameras_it_asks_for(world, tmp_path):
+    from navsim_wajepa.closed_loop.drive import agent_planner, run_closed_loop
+    from tests._hugsim_agents import write_agent_configs
+
+    write_agent_configs(tmp_path / "configs")
+    planners = [agent_planner(f"agent:{name}", tmp_path / "configs") for name in ("front_camera_cv", "lidar_agent")]
+    summary = run_closed_loop(tmp_path / "out", world, "cl_a", planners, [_episode(world, PEDESTRIAN)], progress=False,
+                              image_size=(36, 64))
+    seeing, lidar = summary["runs"]["agent-front_camera_cv"], summary["runs"]["agent-lidar_agent"]
+    assert not seeing["failed"] and seeing["groups"]["all"]["hdscore"] > 0.0
+    assert lidar["failed"] and lidar["groups"]["all"]["hdscore"] == 0.0
+    errors = tmp_path / "out" / "results" / "synthetic_agent-lidar_agent" / _episode(world, PEDESTRIAN).name
+    assert "lidar" in (errors / "wajepa_client_errors.log").read_text()
 
 
 def test_braking_to_a_stop_before_the_red_light_gives_no_violation_and_driving_through_gives_one(world, tmp_path):

@@ -3,10 +3,6 @@ launched as HUGSIM launches it, against the fake HUGSIM server."""
 
 from __future__ import annotations
 
-import os
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
@@ -19,8 +15,6 @@ from navsim_wajepa.closed_loop.hugsim import (
     navsim_command,
     to_hugsim_plan,
 )
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def _compose_tiny():
@@ -101,49 +95,5 @@ def test_the_step_core_answers_eight_finite_waypoints_and_names_bad_input(agent)
         planner.step(_obs_info(2)[0], {"ego_velo": 1.0, "accelerate": 0.0, "command": 2})
 
 
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory, agent):
-    path = tmp_path_factory.mktemp("hugsim") / "epoch=0-step=1.ckpt"
-    trained = _compose_tiny()
-    trained.load_state_dict(agent.state_dict())
-    torch.save({"state_dict": {f"agent.{k}": v for k, v in trained.state_dict().items()}}, path)
-    return path
-
-
-def _client_argv():
-    return ["sh", str(ROOT / "scripts" / "hugsim_client.sh"), "0"]  # HUGSIM runs: zsh <script> <cuda id> <episode>
-
-
-def test_the_launched_client_drives_fifty_steps_against_the_fake_server_and_exits_on_done(tmp_path, checkpoint, monkeypatch):
-    monkeypatch.setenv("WAJEPA_CHECKPOINT", str(checkpoint))
-    monkeypatch.setenv("WAJEPA_AGENT_CONFIG", "wa_jepa_agent_tiny")
-    monkeypatch.setenv("WAJEPA_PYTHON", sys.executable)
-    monkeypatch.setenv("OMP_NUM_THREADS", "1")
-    result = fake_hugsim.run_episode(_client_argv(), tmp_path / "scene-0001_easy_00", steps=50, data_type="waymo")
-    assert result["returncode"] == 0, (tmp_path / "scene-0001_easy_00" / "output.txt").read_text()[-3000:]
-    assert len(result["plans"]) == 50 and all(p is not None for p in result["plans"])
-    assert "50 plans sent" in (tmp_path / "scene-0001_easy_00" / "output.txt").read_text()
-
-
-def test_an_internal_error_is_answered_with_none_and_the_client_keeps_serving(tmp_path, checkpoint):
-    import subprocess
-
-    episode = tmp_path / "scene-0002_hard_00"
-    sim = fake_hugsim.FakeHugsim(episode)
-    env = dict(os.environ, WAJEPA_CHECKPOINT=str(checkpoint), WAJEPA_AGENT_CONFIG="wa_jepa_agent_tiny",
-               WAJEPA_PYTHON=sys.executable, OMP_NUM_THREADS="1")
-    with open(episode / "output.txt", "w") as log:
-        process = subprocess.Popen([*_client_argv(), str(episode)], stdout=log, stderr=subprocess.STDOUT, env=env)
-        try:
-            assert sim.exchange() is not None
-            broken = sim.observation
-            sim.observation = lambda: (broken()[0], {"command": 2})  # an info without ego_box
-            assert sim.exchange() is None  # answered, not silent
-            sim.observation = broken
-            assert sim.exchange() is not None
-            sim.send_done()
-            assert process.wait(timeout=100) == 0
-        finally:
-            if process.poll() is None:
-                process.kill()
-    assert "ego_box" in (episode / "wajepa_client_errors.log").read_text()
+# The launched client against the fake server and the world's server, with one test suite:
+# tests/test_closed_loop_world.py (the protocol suite).

@@ -14,8 +14,9 @@ writes, under ``--out``:
 Planners: ``expert`` (the log's own future, through the controller: the reference), ``cv`` (NAVSIM's
 constant velocity: the current speed, straight ahead), and a study folder's (``--study``) ego-status MLP
 cells (``mlp.pt``, through the HUGSIM client's conversion of ``(obs, info)`` to NAVSIM's ``AgentInput``),
-all in the simulator's process; and every WA-JEPA checkpoint of the study, each driven by the real
-``scripts/hugsim_client.sh`` launched per episode as HUGSIM launches it. A rerun resumes: an episode with its ``episode.json`` is not
+all in the simulator's process; every WA-JEPA checkpoint of the study, and any NAVSIM agent config
+(``agent:NAME[@CHECKPOINT]``), each driven by the real ``scripts/hugsim_client.sh`` launched per episode as
+HUGSIM launches it. ``--jobs N`` runs N episodes at a time, each in its own worker process. A rerun resumes: an episode with its ``episode.json`` is not
 run again. A client that crashes costs its episode, which is recorded as failed (no ``eval.json``) and
 counts as 0 in the tables (HUGSIM's ``--missing zero``), never silently dropped.
 
@@ -55,6 +56,7 @@ class PlannerSpec:
     checkpoint: Optional[str] = None
     overrides: Tuple[str, ...] = ()
     agent_config: str = "wa_jepa_agent_tiny"
+    config_dir: Optional[str] = None  # a hydra config folder with the agent config (the client's --config-dir)
 
     @property
     def label(self) -> str:
@@ -175,9 +177,33 @@ class Worlds:
 
 
 def client_env(spec: PlannerSpec, threads: int) -> Dict[str, str]:
-    return dict(os.environ, WAJEPA_CHECKPOINT=str(spec.checkpoint), WAJEPA_AGENT_CONFIG=spec.agent_config,
-                WAJEPA_PYTHON=sys.executable, WAJEPA_OVERRIDES=" ".join(spec.overrides), WAJEPA_DEVICE="cpu",
-                OMP_NUM_THREADS=str(threads), PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
+    """The environment ``scripts/hugsim_client.sh`` reads, for ``spec``'s agent (nothing inherited from ours)."""
+    env = {k: v for k, v in os.environ.items() if k not in ("WAJEPA_CHECKPOINT", "WAJEPA_CONFIG_DIR")}
+    env.update(WAJEPA_AGENT_CONFIG=spec.agent_config, WAJEPA_PYTHON=sys.executable, WAJEPA_OVERRIDES=" ".join(spec.overrides),
+               WAJEPA_DEVICE="cpu", OMP_NUM_THREADS=str(threads),
+               PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
+    if spec.checkpoint is not None:
+        env["WAJEPA_CHECKPOINT"] = str(spec.checkpoint)
+    if spec.config_dir is not None:
+        env["WAJEPA_CONFIG_DIR"] = str(spec.config_dir)
+    return env
+
+
+def agent_planner(text: str, config_dir: Optional[Path]) -> PlannerSpec:
+    """``agent:NAME`` or ``agent:NAME@CHECKPOINT``: any NAVSIM agent config, launched as a HUGSIM client
+    (``scripts/hugsim_client.sh``; the config is found as the client finds it: ``config_dir``, this
+    package's, NAVSIM's)."""
+    body = text[len("agent:"):]
+    name, _, checkpoint = body.partition("@")
+    if not name or "/" in name or (_ and not checkpoint):
+        raise WorldSimError(f"--planners {text!r}: expected agent:NAME or agent:NAME@CHECKPOINT (NAME an agent config, "
+                            "e.g. agent:constant_velocity_agent)")
+    if checkpoint and not Path(checkpoint).is_file():
+        raise WorldSimError(f"--planners {text!r}: no checkpoint file {checkpoint}")
+    if config_dir is not None and not (Path(config_dir) / "agent" / f"{name}.yaml").is_file():
+        raise WorldSimError(f"--config-dir {config_dir}: no agent/{name}.yaml for --planners {text!r}")
+    return PlannerSpec(f"agent-{name}", kind="client", checkpoint=str(Path(checkpoint).resolve()) if checkpoint else None,
+                       agent_config=name, config_dir=None if config_dir is None else str(Path(config_dir).resolve()))
 
 
 def episode_done(folder: Path) -> bool:
@@ -205,28 +231,68 @@ def picture_episodes(planners: Sequence[PlannerSpec], episodes: Sequence[Episode
 
 def run_closed_loop(out: Path, root: Path, split: str, planners: Sequence[PlannerSpec], episodes: Sequence[EpisodeSpec],
                     reactive: bool = False, image_size=HUGSIM_SIZE, progress: bool = True, threads: int = 1,
-                    timeout: float = 100.0, picture_tags: Sequence[str] = ()) -> Dict[str, Any]:
+                    timeout: float = 100.0, picture_tags: Sequence[str] = (), jobs: int = 1) -> Dict[str, Any]:
     """Every planner through every episode (resuming), then the tables; returns the summary. The first
-    episode of each of ``picture_tags`` gets a GIF per planner (``pictures/<planner>/<episode>.gif``)."""
-    from .pictures import episode_gif
-    from .serve import expert_planner, run_episode
-
+    episode of each of ``picture_tags`` gets a GIF per planner (``pictures/<planner>/<episode>.gif``).
+    ``jobs`` episodes run at a time, each in a worker process with its own simulator (and its own client):
+    an episode is a simulator and a client taking turns, so one episode keeps about one core busy."""
+    if jobs < 1:
+        raise ValueError(f"jobs must be positive, got {jobs}")
     out = Path(out)
     scenarios = out / "scenarios" / DATASET
     scenarios.mkdir(parents=True, exist_ok=True)
     for spec in episodes:
         atomic_write_text(scenarios / f"{spec.scene_name}-easy-00.yaml", scenario_yaml(spec))
-    worlds = Worlds(root)
     todo = [(p, e) for e in episodes for p in planners
             if not episode_done(out / "results" / f"{DATASET}_{p.label}" / e.name)]
     bar = _progress(len(planners) * len(episodes), len(planners) * len(episodes) - len(todo), progress)
     started = time.time()
     pictures = picture_episodes(planners, episodes, picture_tags)
-    for p, e in todo:
-        folder = out / "results" / f"{DATASET}_{p.label}" / e.name
+    tasks = [_EpisodeTask(out, Path(root), p, e, reactive, image_size, threads, timeout, (p.label, e.name) in pictures)
+             for p, e in todo]
+    try:
+        if jobs == 1 or len(tasks) <= 1:
+            worlds = Worlds(root)
+            for task in tasks:
+                task.run(worlds)
+                if bar is not None:
+                    bar.update(1)
+        else:
+            _run_parallel(tasks, jobs, bar)
+    finally:
+        if bar is not None:
+            bar.close()
+    summary = summarize(out, planners, episodes)
+    summary["wall_s"] = {"this_run": round(time.time() - started, 1), "episodes_run": len(todo), "jobs": jobs}
+    summary["reactive"] = bool(reactive)
+    atomic_write_text(out / "closed_loop.json", json.dumps(summary, indent=1) + "\n")
+    atomic_write_text(out / "closed_loop.md", format_summary(summary, out))
+    return summary
+
+
+@dataclass(frozen=True)
+class _EpisodeTask:
+    """One planner through one episode: what a worker process needs to run it (all picklable)."""
+
+    out: Path
+    root: Path
+    planner: PlannerSpec
+    episode: EpisodeSpec
+    reactive: bool
+    image_size: Any
+    threads: int
+    timeout: float
+    picture: bool
+
+    def run(self, worlds: Worlds) -> None:
+        from .pictures import episode_gif
+        from .serve import expert_planner, run_episode
+
+        p, e = self.planner, self.episode
+        folder = self.out / "results" / f"{DATASET}_{p.label}" / e.name
         # a launched client gets HUGSIM's 450 x 800 cameras; the in-process planners do not look at them
-        sim = worlds.sim(e, reactive, image_size if p.kind == "client" else None)
-        sim.record_front = (p.label, e.name) in pictures
+        sim = worlds.sim(e, self.reactive, self.image_size if p.kind == "client" else None)
+        sim.record_front = self.picture
         if p.kind == "expert":
             run_episode(sim, folder, planner=expert_planner(sim))
         elif p.kind == "cv":
@@ -234,19 +300,45 @@ def run_closed_loop(out: Path, root: Path, split: str, planners: Sequence[Planne
         elif p.kind == "mlp":
             run_episode(sim, folder, planner=mlp_planner(Path(p.checkpoint)))
         else:
-            run_episode(sim, folder, client_argv=["sh", str(CLIENT_SCRIPT)], env=client_env(p, threads), timeout=timeout)
+            run_episode(sim, folder, client_argv=["sh", str(CLIENT_SCRIPT)], env=client_env(p, self.threads),
+                        timeout=self.timeout)
         if sim.record_front and sim.frames:
-            episode_gif(sim, sim.front_images, out / "pictures" / p.label / f"{e.name}.gif")
-        if bar is not None:
-            bar.update(1)
-    if bar is not None:
-        bar.close()
-    summary = summarize(out, planners, episodes)
-    summary["wall_s"] = {"this_run": round(time.time() - started, 1), "episodes_run": len(todo)}
-    summary["reactive"] = bool(reactive)
-    atomic_write_text(out / "closed_loop.json", json.dumps(summary, indent=1) + "\n")
-    atomic_write_text(out / "closed_loop.md", format_summary(summary, out))
-    return summary
+            episode_gif(sim, sim.front_images, self.out / "pictures" / p.label / f"{e.name}.gif")
+
+
+_WORKER_WORLDS: Dict[str, Worlds] = {}
+
+
+def _worker_run(task: _EpisodeTask) -> None:
+    """A worker's episode; its log worlds are built once per worker and log."""
+    import torch
+
+    torch.set_num_threads(task.threads)
+    worlds = _WORKER_WORLDS.setdefault(str(task.root), Worlds(task.root))
+    task.run(worlds)
+
+
+def _run_parallel(tasks: Sequence[_EpisodeTask], jobs: int, bar) -> None:
+    """The tasks in ``jobs`` spawned worker processes (in order, so that neighbours share a log). An
+    error in one stops the run after the episodes in flight; every finished episode is on disk already,
+    so a rerun resumes."""
+    import multiprocessing
+    from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+
+    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = [pool.submit(_worker_run, task) for task in tasks]
+        pending = set(futures)
+        try:
+            while pending:
+                done, pending = wait(pending, return_when=FIRST_EXCEPTION)
+                for future in done:
+                    future.result()  # re-raises a worker's error here
+                    if bar is not None:
+                        bar.update(1)
+        except BaseException:
+            for future in pending:
+                future.cancel()
+            raise
 
 
 def _progress(total: int, done: int, enabled: bool):
@@ -347,7 +439,8 @@ def format_summary(summary: Dict[str, Any], out: Path) -> str:
 # ------------------------------------------------------------------------------------- the commands
 
 
-def _planners(text: str, study: Optional[Path]) -> Tuple[Optional[Path], Optional[str], List[PlannerSpec]]:
+def _planners(text: str, study: Optional[Path],
+              config_dir: Optional[Path] = None) -> Tuple[Optional[Path], Optional[str], List[PlannerSpec]]:
     root = split = None
     specs: List[PlannerSpec] = []
     for name in [n for n in text.split(",") if n]:
@@ -362,8 +455,10 @@ def _planners(text: str, study: Optional[Path]) -> Tuple[Optional[Path], Optiona
             if not trained:
                 raise WorldSimError(f"--study {study}: no WA-JEPA cell with a Stage-2 checkpoint")
             specs += trained
+        elif name.startswith("agent:"):
+            specs.append(agent_planner(name, config_dir))
         else:
-            raise WorldSimError(f"--planners: unknown planner {name!r}; choose from expert, cv, study")
+            raise WorldSimError(f"--planners: unknown planner {name!r}; choose from expert, cv, study, agent:NAME")
     if not specs:
         raise WorldSimError("--planners: name at least one planner")
     return root, split, specs
@@ -374,26 +469,35 @@ def run_cli(argv: Optional[List[str]] = None) -> int:
     parser.add_argument("--world", type=Path, default=None, help="a `wajepa make-world` folder (default: the study's)")
     parser.add_argument("--split", default=None, help="its held-out split (default: the study's, study_test)")
     parser.add_argument("--study", type=Path, default=None, help="a `wajepa study` folder: its WA-JEPA checkpoints")
-    parser.add_argument("--planners", default="expert,cv,study", help="comma-separated: expert, cv, study (default all)")
+    parser.add_argument("--planners", default="expert,cv,study",
+                        help="comma-separated: expert, cv, study (default all), and agent:NAME[@CHECKPOINT] for any NAVSIM "
+                             "agent config launched as a HUGSIM client (e.g. agent:constant_velocity_agent)")
+    parser.add_argument("--config-dir", type=Path, default=None,
+                        help="a hydra config folder with an agent/ group, for the agent:NAME planners")
     parser.add_argument("--out", type=Path, default=Path("wajepa_closed_loop"))
     parser.add_argument("--reactive", action="store_true", help="vehicles react to the ego (IDM); default: log replay")
     parser.add_argument("--window-s", type=float, default=10.0, help="episode length in seconds (default 10)")
     parser.add_argument("--episodes", type=int, default=None, help="at most this many episodes (spread over the split)")
     parser.add_argument("--quick", action="store_true", help="2 episodes (a smoke run)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads of a client (default 1)")
+    parser.add_argument("--jobs", type=int, default=1,
+                        help="episodes run at a time, each with its own simulator and client (default 1; 2 on 2 cores "
+                             "halves the wall time: an episode's simulator and client take turns on one core)")
     parser.add_argument("--pictures", default="red_light,obstacle,pedestrian,lead_vehicle", metavar="TAGS",
                         help="a GIF of the first episode of each of these tags, per planner ('' for none)")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     try:
-        check_output_dir(args.out, [p for p in (args.world, args.study) if p is not None])
+        check_output_dir(args.out, [p for p in (args.world, args.study, args.config_dir) if p is not None])
         planner_text = args.planners if args.study is not None or "study" not in args.planners.split(",") else \
             ",".join(n for n in args.planners.split(",") if n != "study")
-        study_root, study_split, planners = _planners(planner_text, args.study)
+        study_root, study_split, planners = _planners(planner_text, args.study, args.config_dir)
         root = args.world or study_root
         split = args.split or study_split
         if root is None or split is None:
             raise WorldSimError("give --world and --split, or --study (a `wajepa study` folder)")
+        if args.jobs < 1 or args.threads < 1:
+            raise WorldSimError(f"--jobs and --threads must be positive, got {args.jobs} and {args.threads}")
         episodes = split_episodes(root, split, args.window_s)
         limit = 2 if args.quick else args.episodes
         if limit is not None:
@@ -405,7 +509,7 @@ def run_cli(argv: Optional[List[str]] = None) -> int:
         print(f"wajepa closed-loop run: error: {error}", file=sys.stderr)
         return 2
     summary = run_closed_loop(args.out, root, split, planners, episodes, reactive=args.reactive,
-                              progress=not args.no_progress, threads=args.threads,
+                              progress=not args.no_progress, threads=args.threads, jobs=args.jobs,
                               picture_tags=[t for t in args.pictures.split(",") if t])
     print((args.out / "closed_loop.md").read_text())
     print(f"closed_loop.md, closed_loop.json and the episodes are in {args.out.resolve()} "

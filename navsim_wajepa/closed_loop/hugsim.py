@@ -95,10 +95,25 @@ def _camera_image(obs: Dict[str, Any], name: str) -> np.ndarray:
     return image
 
 
+def sensor_cameras(agent) -> Tuple[str, ...]:
+    """The NAVSIM cameras a NAVSIM agent asks for (``get_sensor_config()``: a camera that is ``True`` or
+    lists frames); none for an agent without a sensor config. An agent that needs the lidar cannot be
+    driven by HUGSIM, which renders cameras only: a ``ValueError`` that says so."""
+    get = getattr(agent, "get_sensor_config", None)
+    if get is None:
+        return ()
+    sensors = get()
+    if getattr(sensors, "lidar_pc", False):
+        raise ValueError(f"{type(agent).__name__} asks for the lidar (its sensor config's lidar_pc), which HUGSIM "
+                         "does not render; only camera and ego-status agents can be HUGSIM clients")
+    return tuple(name for name in ("cam_f0", "cam_l0", "cam_l1", "cam_l2", "cam_r0", "cam_r1", "cam_r2", "cam_b0")
+                 if getattr(sensors, name, False))
+
+
 class HugsimPlanner:
     """Planning for one HUGSIM episode at a time (``reset`` between episodes): WA-JEPA (its batched
-    sampling, one seed per step), or any NAVSIM agent through its ``compute_trajectory`` (an agent without
-    a ``config`` is given 4 history frames and no cameras)."""
+    sampling, one seed per step), or any NAVSIM agent through its ``compute_trajectory``, given 4 history
+    frames and the cameras its sensor config asks for (``sensor_cameras``)."""
 
     def __init__(self, agent, command: str = "ground_truth", seed: int = 0):
         if command not in COMMANDS:
@@ -106,7 +121,7 @@ class HugsimPlanner:
         self.agent, self.command, self.seed = agent, command, int(seed)
         config = getattr(agent, "config", None)
         self.history_frames = int(getattr(config, "history_frames", 4))
-        self.cameras = tuple(getattr(config, "cameras", ()) or ())
+        self.cameras = tuple(getattr(config, "cameras", ()) or ()) if config is not None else sensor_cameras(agent)
         missing = [c for c in self.cameras if c not in HUGSIM_TO_NAVSIM_CAMERAS.values()]
         if missing:
             raise ValueError(f"the agent uses cameras {missing}, which HUGSIM's rig does not map to")
@@ -242,18 +257,69 @@ def _agent_override(override: str) -> str:
     return plus + (body if body.startswith("agent.") else f"agent.{body}")
 
 
-def load_agent(checkpoint: str, overrides: Sequence[str] = (), agent_config: str = "wa_jepa_agent", device: str = "cuda"):
-    """The agent of a NAVSIM agent config (``agent_configs/agent/<agent_config>.yaml`` plus
-    ``config.<field>=value`` overrides) with ``checkpoint`` loaded, on ``device``, in eval mode."""
-    from hydra import compose, initialize_config_module
-    from hydra.utils import instantiate
+def navsim_agent_config_dir() -> Optional[Path]:
+    """NAVSIM's own agent configs (``navsim/planning/script/config/common``) when the devkit is installed."""
+    from ..devkit import HAVE_NAVSIM
 
+    if not HAVE_NAVSIM:
+        return None
+    import navsim
+
+    folder = Path(navsim.__file__).resolve().parent / "planning" / "script" / "config" / "common"
+    return folder if (folder / "agent").is_dir() else None
+
+
+def _compose_agent_config(agent_config: str, overrides: Sequence[str], config_dir: Optional[Path]):
+    """``agent/<agent_config>.yaml`` of ``config_dir``, else of this package, else of NAVSIM's devkit."""
+    from hydra import compose, initialize_config_dir, initialize_config_module
+
+    composed = [_agent_override(o) for o in overrides]
+    if config_dir is not None:
+        config_dir = Path(config_dir).resolve()
+        if not (config_dir / "agent" / f"{agent_config}.yaml").is_file():
+            raise FileNotFoundError(f"--config-dir {config_dir}: no agent/{agent_config}.yaml (expected a hydra config "
+                                    "folder with an agent/ group, e.g. NAVSIM's navsim/planning/script/config/common)")
+        with initialize_config_dir(config_dir=str(config_dir), version_base=None):
+            return compose(config_name=f"agent/{agent_config}", overrides=composed).agent
+    import importlib
+
+    ours = Path(list(importlib.import_module("navsim_wajepa.agent_configs.agent").__path__)[0])
+    navsim_dir = navsim_agent_config_dir()
+    if not (ours / f"{agent_config}.yaml").is_file() and navsim_dir is not None \
+            and (navsim_dir / "agent" / f"{agent_config}.yaml").is_file():
+        with initialize_config_dir(config_dir=str(navsim_dir), version_base=None):
+            return compose(config_name=f"agent/{agent_config}", overrides=composed).agent
+    if not (ours / f"{agent_config}.yaml").is_file():
+        names = sorted(p.stem for p in ours.glob("*.yaml"))
+        if navsim_dir is not None:
+            names += sorted(p.stem for p in (navsim_dir / "agent").glob("*.yaml"))
+        raise FileNotFoundError(f"--agent-config {agent_config!r}: no such agent config; choose from {', '.join(names)}"
+                                f"{'' if navsim_dir is not None else ' (NAVSIM devkit not installed: its agents are not listed)'}"
+                                ", or give --config-dir")
     with initialize_config_module("navsim_wajepa.agent_configs", version_base=None):
-        cfg = compose(config_name=f"agent/{agent_config}",
-                      overrides=[_agent_override(o) for o in overrides]).agent
-    cfg.checkpoint_path = str(checkpoint)
-    # the devkit's TrajectorySampling (nuPlan's when installed, the stand-in otherwise)
-    cfg.trajectory_sampling._target_ = "navsim_wajepa.devkit.TrajectorySampling"
+        return compose(config_name=f"agent/{agent_config}", overrides=composed).agent
+
+
+def load_agent(checkpoint: Optional[str], overrides: Sequence[str] = (), agent_config: str = "wa_jepa_agent",
+               device: str = "cuda", config_dir: Optional[Path] = None):
+    """The agent of a NAVSIM agent config plus ``key=value`` overrides (``config.<field>`` for ours), with
+    ``checkpoint`` loaded, on ``device``, in eval mode. The config is ``agent/<agent_config>.yaml`` of
+    ``config_dir``, else this package's (``agent_configs/agent/``), else NAVSIM's (its constant-velocity,
+    ego-status MLP, ... agents). An agent whose config has a ``checkpoint_path`` needs ``checkpoint``."""
+    from hydra.utils import instantiate
+    from omegaconf import open_dict
+
+    cfg = _compose_agent_config(agent_config, overrides, config_dir)
+    if checkpoint is not None:
+        if "checkpoint_path" not in cfg:
+            raise ValueError(f"agent config {agent_config!r} has no checkpoint_path, so it takes no checkpoint "
+                             f"(got {checkpoint}); leave WAJEPA_CHECKPOINT / --checkpoint unset")
+        cfg.checkpoint_path = str(checkpoint)
+    elif "checkpoint_path" in cfg and cfg.checkpoint_path is None:
+        raise ValueError(f"agent config {agent_config!r} needs a checkpoint: set WAJEPA_CHECKPOINT (--checkpoint)")
+    if "trajectory_sampling" in cfg:  # the devkit's TrajectorySampling (nuPlan's when installed, else the stand-in)
+        with open_dict(cfg):
+            cfg.trajectory_sampling._target_ = "navsim_wajepa.devkit.TrajectorySampling"
     agent = instantiate(cfg)
     agent.initialize()
     if device.startswith("cuda") and not torch.cuda.is_available():
@@ -265,8 +331,13 @@ def client_cli(argv: Optional[List[str]] = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m navsim_wajepa.closed_loop.hugsim",
                                      description="WA-JEPA client of HUGSIM's closed loop (named pipes in EPISODE_DIR)")
     parser.add_argument("episode_dir", type=Path)
-    parser.add_argument("--checkpoint", required=True, help="a Stage-2 checkpoint of this agent config")
-    parser.add_argument("--agent-config", default="wa_jepa_agent", help="agent config name (agent_configs/agent/)")
+    parser.add_argument("--checkpoint", default=None,
+                        help="the agent's checkpoint (a Stage-2 checkpoint for WA-JEPA); none for an agent without one")
+    parser.add_argument("--agent-config", default="wa_jepa_agent",
+                        help="agent config name: agent/<name>.yaml of --config-dir, of agent_configs/ in this package, "
+                             "or of NAVSIM's devkit (constant_velocity_agent, ego_status_mlp_agent, ...)")
+    parser.add_argument("--config-dir", type=Path, default=None,
+                        help="a hydra config folder with an agent/ group, searched first (e.g. your own agents')")
     parser.add_argument("--command", choices=COMMANDS, default="ground_truth",
                         help="ground_truth: HUGSIM's command (the paper); straight: fixed, as the LTF/DrivoR clients")
     parser.add_argument("--seed", type=int, default=0, help="sampling seed of step 0; step k uses seed + k")
@@ -276,8 +347,9 @@ def client_cli(argv: Optional[List[str]] = None) -> int:
     if not args.episode_dir.is_dir():
         parser.error(f"no episode folder {args.episode_dir}")
     alive = parent_alive(os.getppid())  # HUGSIM launches the client (scripts/hugsim_client.sh execs it)
-    try:
-        agent = load_agent(args.checkpoint, args.overrides, args.agent_config, args.device)
+    try:  # an agent that asks for the lidar fails in HugsimPlanner
+        planner = HugsimPlanner(load_agent(args.checkpoint, args.overrides, args.agent_config, args.device,
+                                           args.config_dir), command=args.command, seed=args.seed)
     except Exception as error:  # noqa: BLE001 - any start-up failure is answered, logged and named
         _log_error(args.episode_dir, f"start-up ({type(error).__name__}: {error})")
         try:
@@ -286,7 +358,7 @@ def client_cli(argv: Optional[List[str]] = None) -> int:
             print(f"wajepa hugsim client: {gone}", file=sys.stderr)
         return 1
     try:
-        sent = serve(HugsimPlanner(agent, command=args.command, seed=args.seed), args.episode_dir, alive=alive)
+        sent = serve(planner, args.episode_dir, alive=alive)
     except PeerGoneError as error:
         print(f"wajepa hugsim client: error: the simulator is gone without 'Done': {error}", file=sys.stderr)
         return 1

@@ -31,6 +31,7 @@ def world(tmp_path_factory):
     (["--world", "{world}", "--split", "cl_a", "--window-s", "0.5"], "window_s must be at least"),
     (["--study", "{tmp}", "--planners", "study"], "no results.json"),
     (["--planners", "expert"], "give --world and --split"),
+    (["--world", "{world}", "--split", "cl_a", "--jobs", "0"], "--jobs and --threads must be positive"),
     (["--world", "{world}", "--split", "cl_a", "--out", "{world}"], "is one of this command's inputs"),
 ])
 def test_bad_input_is_refused_naming_the_option(world, tmp_path, capsys, args, message):
@@ -80,7 +81,8 @@ def test_a_killed_run_resumes_without_redoing_the_episodes_it_finished(world, tm
     process.wait()
     finished = {p: p.stat().st_mtime_ns for p in out.glob("results/*/*/episode.json")}
     assert finished and not (out / "closed_loop.json").exists()
-    again = subprocess.run(argv + ["--out", str(out)], env=env, capture_output=True, text=True, timeout=600)
+    # the rerun in two worker processes: the same tables as one process gave
+    again = subprocess.run(argv + ["--out", str(out), "--jobs", "2"], env=env, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stderr[-2000:]
     assert all(p.stat().st_mtime_ns == t for p, t in finished.items())  # not run again
     resumed, reference = (json.loads((d / "closed_loop.json").read_text()) for d in (out, tmp_path / "whole"))
