@@ -472,6 +472,15 @@ def test_without_the_devkit_score_fails_with_install_instructions(tmp_path, caps
     assert not (tmp_path / "out").exists()  # nothing was started
 
 
+def test_an_unquoted_lightning_checkpoint_name_is_refused_with_the_quoted_override_to_write(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        parse_score_args(["--out", str(tmp_path), "agent.checkpoint_path=/runs/epoch=3-step=40.ckpt"])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and "agent.checkpoint_path='/runs/epoch=3-step=40.ckpt'" in err
+    _, overrides = parse_score_args(["--out", str(tmp_path), "agent.checkpoint_path='/runs/epoch=3-step=40.ckpt'"])
+    assert overrides == ["agent.checkpoint_path='/runs/epoch=3-step=40.ckpt'"]
+
+
 def test_cli_rejects_arguments_that_are_neither_options_nor_overrides(tmp_path):
     with pytest.raises(SystemExit):
         parse_score_args(["--out", str(tmp_path), "navtest"])

@@ -142,6 +142,11 @@ def parse_score_args(argv: Sequence[str]) -> Tuple[argparse.Namespace, List[str]
     not_overrides = [a for a in rest if "=" not in a and not a.startswith("~")]
     if not_overrides:
         parser.error(f"unrecognized arguments {not_overrides}: options start with --, NAVSIM overrides are key=value")
+    unquoted = [a for a in rest if "=" in a.split("=", 1)[-1] and a.split("=", 1)[-1][:1] not in ("'", '"')]
+    if unquoted:  # hydra's own message is "mismatched input '=' expecting <EOF>"
+        key = unquoted[0].split("=", 1)[0]
+        parser.error(f"NAVSIM override {unquoted[0]!r}: its value has an '=', which hydra reads only inside quotes "
+                     f"(Lightning names checkpoints epoch=N-step=M.ckpt); write \"{key}='{unquoted[0].split('=', 1)[1]}'\"")
     return args, rest
 
 
@@ -152,7 +157,7 @@ CHECKPOINT_KEYS = ("agent.checkpoint_path", "agent.config.stage1_checkpoint", "m
 def score_cli(argv: Sequence[str]) -> int:
     """``wajepa score --out DIR [options] <NAVSIM overrides>``; see docs/scoring.md."""
     args, overrides = parse_score_args(argv)
-    checkpoints = [a.split("=", 1)[1] for a in overrides if a.split("=", 1)[0].lstrip("+") in CHECKPOINT_KEYS]
+    checkpoints = [a.split("=", 1)[1].strip("'\"") for a in overrides if a.split("=", 1)[0].lstrip("+") in CHECKPOINT_KEYS]
     check_output_dir(args.out, inputs=checkpoints)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:

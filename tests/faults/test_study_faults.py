@@ -108,6 +108,7 @@ def test_resume_with_other_settings_names_every_difference_and_touches_nothing(t
 
 @pytest.mark.parametrize("argv, named", [(["--training-seeds", "0,a"], "--training-seeds"),
                                          (["--training-seeds", "1,1"], "--training-seeds"),
+                                         (["--curve-seeds", "0,-1"], "--curve-seeds"),
                                          (["--threads", "0"], "--threads")])
 def test_bad_seed_lists_and_thread_counts_exit_2(tmp_path, capsys, argv, named):
     code, err = _run(["--quick", "--out", tmp_path / "study", "--no-progress", *argv], capsys)
