@@ -49,8 +49,12 @@ class DemoSettings:
     train_logs: int = 12
     test_logs: int = 4
     frames: int = 60
-    stage1_steps: int = 150  # three Stage-1 runs (flow, blind, regression) and two Stage-2 runs: < 10 min on 2 cores
-    stage2_steps: int = 600
+    # three Stage-1 runs (flow, blind, regression) and two Stage-2 runs, two cells at a time: < 10 min on 2 cores.
+    # The study's curves were still falling at these lengths (docs/study.md), so the demo spends its 10 minutes on
+    # training: Stage 1 past the 250 steps by which its held-out loss has fallen most of the way, Stage 2 twice
+    # its first 600 steps
+    stage1_steps: int = 250
+    stage2_steps: int = 1200
     mlp_steps: int = 2000
     batch_size: int = 16
 
