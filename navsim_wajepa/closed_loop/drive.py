@@ -219,14 +219,19 @@ def episode_done(folder: Path) -> bool:
     return status == "failed" or (status == "scored" and (folder / "eval.json").is_file())
 
 
+def first_seeds(planners: Sequence[PlannerSpec]) -> List[PlannerSpec]:
+    """Each planner's first training seed only (``--quick``: a smoke run needs every planner, not every seed)."""
+    kept: Dict[str, PlannerSpec] = {}
+    for p in planners:
+        kept.setdefault(p.key, p)
+    return list(kept.values())
+
+
 def picture_episodes(planners: Sequence[PlannerSpec], episodes: Sequence[EpisodeSpec], tags: Sequence[str]):
     """(planner label, episode name) of the GIFs to draw: the first episode of each of ``tags``, for every
     planner's first training seed."""
-    first_seed: Dict[str, PlannerSpec] = {}
-    for p in planners:
-        first_seed.setdefault(p.key, p)
     chosen = [next(e for e in episodes if e.tag == tag) for tag in tags if any(e.tag == tag for e in episodes)]
-    return {(p.label, e.name) for p in first_seed.values() for e in chosen}
+    return {(p.label, e.name) for p in first_seeds(planners) for e in chosen}
 
 
 def run_closed_loop(out: Path, root: Path, split: str, planners: Sequence[PlannerSpec], episodes: Sequence[EpisodeSpec],
@@ -478,7 +483,8 @@ def run_cli(argv: Optional[List[str]] = None) -> int:
     parser.add_argument("--reactive", action="store_true", help="vehicles react to the ego (IDM); default: log replay")
     parser.add_argument("--window-s", type=float, default=10.0, help="episode length in seconds (default 10)")
     parser.add_argument("--episodes", type=int, default=None, help="at most this many episodes (spread over the split)")
-    parser.add_argument("--quick", action="store_true", help="2 episodes (a smoke run)")
+    parser.add_argument("--quick", action="store_true",
+                        help="a smoke run: 2 episodes, and only the first training seed of each planner")
     parser.add_argument("--threads", type=int, default=1, help="torch threads of a client (default 1)")
     parser.add_argument("--jobs", type=int, default=1,
                         help="episodes run at a time, each with its own simulator and client (default 1; 2 on 2 cores "
@@ -499,6 +505,8 @@ def run_cli(argv: Optional[List[str]] = None) -> int:
         if args.jobs < 1 or args.threads < 1:
             raise WorldSimError(f"--jobs and --threads must be positive, got {args.jobs} and {args.threads}")
         episodes = split_episodes(root, split, args.window_s)
+        if args.quick:
+            planners = first_seeds(planners)
         limit = 2 if args.quick else args.episodes
         if limit is not None:
             if limit < 1:

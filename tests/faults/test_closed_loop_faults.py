@@ -65,6 +65,26 @@ def test_a_client_that_cannot_start_costs_its_episode_which_is_recorded_and_coun
     assert summary["runs"]["cv"]["groups"]["all"]["hdscore"] > 0.0
 
 
+def test_quick_runs_two_episodes_spread_over_the_split(world, tmp_path, capsys):
+    out = tmp_path / "quick"
+    assert closed_loop_cli(["run", "--world", str(world), "--split", "cl_a", "--planners", "expert,cv", "--quick",
+                            "--window-s", "4", "--pictures", "", "--no-progress", "--out", str(out)]) == 0
+    summary = json.loads((out / "closed_loop.json").read_text())
+    episodes = split_episodes(world, "cl_a", 4.0)
+    assert summary["episodes"] == 2 and summary["wall_s"]["episodes_run"] == 4
+    names = {p.parent.name for p in out.glob("results/synthetic_cv/*/episode.json")}
+    assert names == {episodes[0].name, episodes[-1].name}  # the first and the last window of the split
+    assert "2 episodes" in capsys.readouterr().out
+
+
+def test_quick_keeps_every_planner_and_only_its_first_training_seed():
+    from navsim_wajepa.closed_loop.drive import first_seeds
+
+    specs = [PlannerSpec("expert", kind="expert"), PlannerSpec("wajepa", 1), PlannerSpec("wajepa", 0),
+             PlannerSpec("blind", 2), PlannerSpec("cv", kind="cv")]
+    assert [p.label for p in first_seeds(specs)] == ["expert", "wajepa-seed1", "blind-seed2", "cv"]
+
+
 def test_a_killed_run_resumes_without_redoing_the_episodes_it_finished(world, tmp_path):
     argv = [sys.executable, "-c", "import sys; from navsim_wajepa.closed_loop.drive import closed_loop_cli; "
             "sys.exit(closed_loop_cli())", "run", "--world", str(world), "--split", "cl_a", "--planners", "expert,cv",
