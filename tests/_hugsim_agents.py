@@ -6,12 +6,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from navsim_wajepa.devkit import AbstractAgent, SensorConfig, Trajectory
+from navsim_wajepa.devkit import AbstractAgent, SensorConfig, Trajectory, agent_init_takes_trajectory_sampling
 
 
 class FrontCameraConstantVelocityAgent(AbstractAgent):
     def __init__(self, trajectory_sampling):
-        super().__init__(trajectory_sampling)
+        if agent_init_takes_trajectory_sampling():  # NAVSIM v2 and the stand-ins
+            super().__init__(trajectory_sampling)
+        else:  # NAVSIM v1.1
+            super().__init__()
+            self._trajectory_sampling = trajectory_sampling
 
     def name(self) -> str:
         return type(self).__name__

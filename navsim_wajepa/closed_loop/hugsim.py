@@ -257,21 +257,11 @@ def _agent_override(override: str) -> str:
     return plus + (body if body.startswith("agent.") else f"agent.{body}")
 
 
-def navsim_agent_config_dir() -> Optional[Path]:
-    """NAVSIM's own agent configs (``navsim/planning/script/config/common``) when the devkit is installed."""
-    from ..devkit import HAVE_NAVSIM
-
-    if not HAVE_NAVSIM:
-        return None
-    import navsim
-
-    folder = Path(navsim.__file__).resolve().parent / "planning" / "script" / "config" / "common"
-    return folder if (folder / "agent").is_dir() else None
-
-
 def _compose_agent_config(agent_config: str, overrides: Sequence[str], config_dir: Optional[Path]):
     """``agent/<agent_config>.yaml`` of ``config_dir``, else of this package, else of NAVSIM's devkit."""
     from hydra import compose, initialize_config_dir, initialize_config_module
+
+    from ..devkit import navsim_agent_config_dir
 
     composed = [_agent_override(o) for o in overrides]
     if config_dir is not None:

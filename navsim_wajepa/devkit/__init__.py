@@ -41,6 +41,7 @@ __all__ = [
     "DEVKIT_STATUS",
     "DEVKIT_HALF_INSTALLED",
     "package_path",
+    "navsim_agent_config_dir",
     "NAVSIM_VERSION",
     "agent_init_takes_trajectory_sampling",
     "NAVSIM_INTERVAL_LENGTH",
@@ -157,6 +158,16 @@ def package_path(name: str) -> Optional[str]:
         return None
     locations = list(spec.submodule_search_locations or [])
     return locations[0] if locations else spec.origin
+
+
+def navsim_agent_config_dir() -> Optional[Path]:
+    """NAVSIM's own hydra configs with its ``agent/`` group (``navsim/planning/script/config/common``) when the
+    devkit is installed; None otherwise."""
+    if not HAVE_NAVSIM:
+        return None
+    root = package_path("navsim")
+    folder = None if root is None else Path(root) / "planning" / "script" / "config" / "common"
+    return folder if folder is not None and (folder / "agent").is_dir() else None
 
 
 def _devkit_status() -> str:
