@@ -215,6 +215,15 @@ def test_results_json_of_a_resumed_study_equals_an_uninterrupted_one_apart_from_
                 assert again[group][metric] == pytest.approx(value, rel=1e-6, abs=1e-9), (group, metric)
     assert record["curve"][-1]["groups"] != point["groups"]  # the curve moved between its two points
 
+    # --open-loop-noise per_scene: held-out scene i of seed k draws its own noise, whatever the batching
+    shared = sample_test(agent, runner.data, (0, 1))
+    own = sample_test(agent, runner.data, (0, 1), noise="per_scene")
+    assert own.shape == shared.shape and not np.allclose(own, shared)
+    scene = 17  # in the second batch of 16
+    features, _ = runner.data.test_set[scene]
+    alone = agent.sample_trajectories({k: v.unsqueeze(0) for k, v in features.items()}, [1], scene_seeds=[scene])
+    np.testing.assert_allclose(alone[0, 0].numpy(), own[1, scene], rtol=1e-5, atol=1e-6)
+
 
 def test_the_foreach_adamw_of_both_stages_takes_the_same_steps_as_the_per_parameter_loop(make_agent_config):
     """The optimiser's speed lever (multi-tensor kernels) keeps the maths: after three steps on the same

@@ -151,6 +151,37 @@ def test_seed_alone_equals_seed_inside_a_batch_of_ten(causal):
     torch.testing.assert_close(flipped.flip(0)[:, 0], ten[:, 7], rtol=1e-9, atol=1e-9)
 
 
+@pytest.mark.parametrize("design", ["joint", "cascaded"])
+def test_scene_seeds_give_every_scene_its_own_noise_and_keep_seeds_a_batch_axis(design):
+    model = WAJEPA(tiny_config(stage2_design=design), build_target_encoder=False).double().eval()
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    x = clips(batch=1)
+    _, hist, ego = stage2_inputs(batch=1)
+    z = model.encode_context(x[:, :, :4].double() / 255.0)
+    twice = lambda t: t.expand(2, *t.shape[1:]).clone()  # noqa: E731  (the same scene twice)
+    z2, hist2, ego2 = twice(z), twice(hist.double()), twice(ego.double())
+    shared = model.sample_actions(z2, hist2, ego2, [3, 4])["actions"]
+    torch.testing.assert_close(shared[0], shared[1], rtol=0, atol=0)  # shared noise: equal inputs, equal plans
+    own = model.sample_actions(z2, hist2, ego2, [3, 4], scene_seeds=[10, 11])["actions"]
+    assert not torch.allclose(own[0], own[1])  # per-scene noise: the same scene as scene 10 and 11 differs
+    alone = model.sample_actions(z2[1:], hist2[1:], ego2[1:], [4], scene_seeds=[11])["actions"]
+    torch.testing.assert_close(alone[0, 0], own[1, 1], rtol=1e-9, atol=1e-9)  # alone equals inside the batch
+    with pytest.raises(ValueError, match="scene_seeds has 1 entries for a batch of 2"):
+        model.sample_actions(z2, hist2, ego2, [3], scene_seeds=[0])
+
+
+def test_scene_stream_seed_mixes_seed_and_scene_and_refuses_negatives():
+    from navsim_wajepa.model.flow import scene_stream_seed
+
+    streams = {scene_stream_seed(k, i) for k in range(10) for i in range(100)}
+    assert len(streams) == 1000 and scene_stream_seed(1, 0) != scene_stream_seed(0, 1)
+    assert scene_stream_seed(3, 7) == scene_stream_seed(3, 7)
+    with pytest.raises(ValueError, match="non-negative"):
+        scene_stream_seed(-1, 0)
+
+
 @pytest.mark.parametrize("design,objective,causal", [("joint", "flow", True), ("joint", "regression", False),
                                                      ("joint", "none", False), ("cascaded", "flow", False),
                                                      ("cascaded", "none", False), ("cascaded", "flow", True)])

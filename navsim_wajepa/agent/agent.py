@@ -189,18 +189,22 @@ class WAJEPAAgent(AbstractAgent):
 
     # ------------------------------------------------------------------ beyond NAVSIM
     @torch.no_grad()
-    def sample_trajectories(self, features: Dict[str, Tensor], seeds: Sequence[int]) -> Tensor:
+    def sample_trajectories(self, features: Dict[str, Tensor], seeds: Sequence[int],
+                            scene_seeds: Optional[Sequence[int]] = None) -> Tensor:
         """Trajectories ``[B, S, 8, 3]`` in metres / radians, one per seed; the history is
-        encoded once and the seeds are a batch axis (seed k alone equals seed k in a batch)."""
+        encoded once and the seeds are a batch axis (seed k alone equals seed k in a batch).
+        ``scene_seeds`` (one per scene) gives every scene its own noise (``WAJEPA.sample_actions``)."""
         device = self.device
         features = {k: v.to(device, non_blocking=True) for k, v in features.items()}
         with self._autocast():
-            return self._plan(self.model.encode_context(self._cameras(features, "cameras")), features, seeds)
+            return self._plan(self.model.encode_context(self._cameras(features, "cameras")), features, seeds, scene_seeds)
 
-    def _plan(self, z_ctx: Tensor, features: Dict[str, Tensor], seeds: Sequence[int]) -> Tensor:
+    def _plan(self, z_ctx: Tensor, features: Dict[str, Tensor], seeds: Sequence[int],
+              scene_seeds: Optional[Sequence[int]] = None) -> Tensor:
         """Trajectories ``[B, S, 8, 3]`` in metres / radians sampled from an encoded history."""
         actions = self.model.sample_actions(
-            z_ctx, self._real(features["history_actions"]), self._real(features["ego_state"]), seeds
+            z_ctx, self._real(features["history_actions"]), self._real(features["ego_state"]), seeds,
+            scene_seeds=scene_seeds,
         )["actions"]
         return self.normalizer.denormalize(actions.float())
 

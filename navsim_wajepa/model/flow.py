@@ -150,6 +150,16 @@ def seed_generators(seeds: Sequence[int], device: Union[str, torch.device] = "cp
     return gens
 
 
+def scene_stream_seed(seed: int, scene_seed: int) -> int:
+    """The generator seed of one (sampling seed, scene) pair when scenes draw independent noise: both
+    are mixed by numpy's ``SeedSequence``, so neighbouring scenes and seeds get unrelated streams."""
+    import numpy as np
+
+    if int(seed) < 0 or int(scene_seed) < 0:
+        raise ValueError(f"scene_stream_seed: seed {seed} and scene seed {scene_seed} must be non-negative integers")
+    return int(np.random.SeedSequence([int(seed), int(scene_seed)]).generate_state(1, dtype=np.uint64)[0])
+
+
 def make_noise(shape_per_sample: Sequence[int], generators: Sequence[torch.Generator],
                device: Union[str, torch.device, None] = None, dtype: torch.dtype = torch.float32) -> Tensor:
     """Gaussian noise ``[len(generators), *shape_per_sample]``: row i is drawn from
@@ -173,6 +183,7 @@ __all__ = [
     "euler_sample",
     "interpolate",
     "make_noise",
+    "scene_stream_seed",
     "sample_flow_time",
     "seed_generators",
     "x_to_velocity",

@@ -35,7 +35,7 @@ from ..vehicle import MODEL_CAMERA_ORDER
 from . import cascaded
 from . import encoder as encoder_lib
 from .checkpoint import load_vjepa2_encoder
-from .flow import euler_sample, interpolate, make_noise, sample_flow_time, seed_generators
+from .flow import euler_sample, interpolate, make_noise, sample_flow_time, scene_stream_seed, seed_generators
 from .image_encoders import IMAGE_ENCODER_FAMILIES, build_image_encoder, load_image_encoder_weights
 from .losses import action_loss, future_loss, stage2_total_loss
 from .masking import MaskingConfig, fill_and_scatter, sample_future_masks
@@ -411,22 +411,31 @@ class WAJEPA(nn.Module):
     # ------------------------------------------------------------------ inference
     @torch.no_grad()
     def sample_actions(self, z_ctx: Tensor, history_actions: Tensor, ego_state: Tensor, seeds: Sequence[int],
-                       return_future: bool = False) -> Dict[str, Tensor]:
+                       return_future: bool = False, scene_seeds: Optional[Sequence[int]] = None) -> Dict[str, Tensor]:
         """Planning inference: future latents and normalised actions start from Gaussian noise
         and are integrated with ``num_sampling_steps`` Euler steps of the x-prediction.
 
         ``seeds`` is a batch axis: each (scene, seed) pair draws its noise from a generator seeded
         by that seed alone, so seed k gives the same sample alone, inside a batch of seeds, or in
         any scene order. The causal context is encoded once per scene and its per-layer keys and
-        values are reused over all steps and seeds. Returns ``actions`` ``[B, S, K, 3]``
-        (normalised) and, with ``return_future``, ``future`` ``[B, S, N_f, D]``."""
+        values are reused over all steps and seeds. With ``scene_seeds`` (one non-negative integer per
+        scene), scene b's generator for seed k is seeded by ``scene_stream_seed(k, scene_seeds[b])``
+        instead, so different scenes draw independent noise (the study's open-loop measure); still
+        the same sample alone or in any batch. Returns ``actions`` ``[B, S, K, 3]`` (normalised) and,
+        with ``return_future``, ``future`` ``[B, S, N_f, D]``."""
         if self.cfg.stage != 2:
             raise RuntimeError("sample_actions needs a Stage-2 model (cfg.stage=2)")
         seeds = [int(s) for s in seeds]
         b, s = z_ctx.shape[0], len(seeds)
         device = z_ctx.device
-        # Generator per (scene, seed), each seeded by the seed alone.
-        generators = [g for _ in range(b) for g in seed_generators(seeds, device)]
+        # Generator per (scene, seed), each seeded by the seed alone (or by the seed and the scene's seed).
+        if scene_seeds is None:
+            generators = [g for _ in range(b) for g in seed_generators(seeds, device)]
+        else:
+            if len(scene_seeds) != b:
+                raise ValueError(f"sample_actions: scene_seeds has {len(scene_seeds)} entries for a batch of {b} scenes")
+            generators = [g for scene in scene_seeds
+                          for g in seed_generators([scene_stream_seed(k, scene) for k in seeds], device)]
         rep = lambda x: x.repeat_interleave(s, dim=0)  # noqa: E731  (sample-major: scene b, then its seeds)
         hist, ego = rep(history_actions), rep(ego_state)
         act_shape = (self.cfg.num_action_steps, self.cfg.action_dim)

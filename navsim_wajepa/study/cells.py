@@ -27,6 +27,9 @@ from ..fileio import atomic_path, atomic_write_text
 RECORD, ARRAYS, STARTED = "cell.json", "cell.npz", "cell.started"
 # settings that pick which cells run, not what a cell computes
 NOT_FINGERPRINTED = ("planners", "training_seeds")
+# settings added after studies were run, left out of the fingerprint at the value that reproduces what
+# those studies computed, so that their folders still resume
+ADDED_LATER = {"open_loop_noise": "shared"}
 
 
 class StudyStateError(RuntimeError):
@@ -35,7 +38,8 @@ class StudyStateError(RuntimeError):
 
 def settings_fingerprint(settings: Mapping[str, Any]) -> Dict[str, Any]:
     """The settings a cell's result depends on, as a plain JSON-able dict."""
-    return {k: v for k, v in json.loads(json.dumps(dict(settings), default=list)).items() if k not in NOT_FINGERPRINTED}
+    plain = json.loads(json.dumps(dict(settings), default=list))
+    return {k: v for k, v in plain.items() if k not in NOT_FINGERPRINTED and not (k in ADDED_LATER and v == ADDED_LATER[k])}
 
 
 def fingerprint_digest(fingerprint: Mapping[str, Any]) -> str:

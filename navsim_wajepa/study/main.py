@@ -147,6 +147,12 @@ def study_cli(argv: Optional[List[str]] = None) -> int:
     parser.add_argument("--curve-seeds", default=None, metavar="SEEDS",
                         help="sampling seeds each curve point is measured with (default 0; the final evaluation uses "
                              "every sampling seed)")
+    parser.add_argument("--open-loop-noise", choices=("shared", "per_scene"), default=None,
+                        help="noise of the open-loop evaluation: 'shared' (default; every held-out scene of seed k draws "
+                             "the same noise, as the agent in NAVSIM) or 'per_scene' (each scene its own: the same "
+                             "expected error, measured with far less variance)")
+    parser.add_argument("--train-logs", type=int, default=None, metavar="N",
+                        help="training logs of the study's world (default 36; quick 6); the held-out logs stay the same")
     parser.add_argument("--stage1-curve", default=None, metavar="STEPS",
                         help="Stage-1 curve: the Stage-1 loss on held-out clips at these Stage-1 steps")
     parser.add_argument("--stage1-only", action="store_true",
@@ -200,6 +206,13 @@ def study_cli(argv: Optional[List[str]] = None) -> int:
         settings = settings.with_overrides(training_seeds=_integers(parser, "--training-seeds", args.training_seeds))
     if args.curve_seeds:
         settings = settings.with_overrides(curve_seeds=_integers(parser, "--curve-seeds", args.curve_seeds))
+    try:
+        if args.open_loop_noise:
+            settings = settings.with_overrides(open_loop_noise=args.open_loop_noise)
+        if args.train_logs is not None:
+            settings = settings.with_overrides(train_logs=args.train_logs)
+    except ValueError as error:
+        parser.error(str(error))
     if args.stage1_only and (args.pdms or not any(planner(k).stage1 is not None for k in keys)):
         parser.error("--stage1-only: runs no planner, so no --pdms; and needs a planner with a Stage 1 in --planners "
                      "(e.g. --planners wajepa)")

@@ -66,6 +66,9 @@ def planner(key: str) -> Planner:
     raise ValueError(f"unknown planner {key!r}; choose from {PLANNER_KEYS}")
 
 
+OPEN_LOOP_NOISE = ("shared", "per_scene")
+
+
 @dataclass(frozen=True)
 class StudySettings:
     """The study's world, model size and budgets. ``full()`` is the study of ``docs/study.md``;
@@ -91,6 +94,11 @@ class StudySettings:
     curve: Tuple[int, ...] = ()
     mlp_curve: Tuple[int, ...] = ()
     curve_seeds: Tuple[int, ...] = (0,)
+    # the noise of the open-loop evaluation (curve points and the final one): "shared", every held-out
+    # scene of sampling seed k draws the same noise (what the agent does in NAVSIM with seed k), or
+    # "per_scene", scene i of seed k draws its own (``scene_stream_seed(k, i)``). Both estimate the same
+    # expected error; per-scene noise does so with far less variance per seed (docs/study.md)
+    open_loop_noise: str = "shared"
     # the Stage-1 curve (``--stage1-curve``): the Stage-1 loss on held-out clips at these Stage-1 steps,
     # on at most ``stage1_curve_clips`` clips spread evenly over the held-out logs
     stage1_curve: Tuple[int, ...] = ()
@@ -120,6 +128,14 @@ class StudySettings:
         return replace(self, **kwargs)
 
     def __post_init__(self) -> None:
+        if self.open_loop_noise not in OPEN_LOOP_NOISE:
+            raise ValueError(f"--open-loop-noise (StudySettings.open_loop_noise): expected one of {OPEN_LOOP_NOISE}, "
+                             f"got {self.open_loop_noise!r}")
+        for name in ("train_logs", "test_logs"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                option = "--" + name.replace("_", "-")
+                raise ValueError(f"{option} (StudySettings.{name}): expected a positive number of logs, got {value!r}")
         for name, steps, budget in (("curve", self.curve, self.stage2_steps), ("mlp_curve", self.mlp_curve, self.mlp_steps),
                                     ("stage1_curve", self.stage1_curve, self.stage1_steps)):
             beyond = [s for s in steps if s > budget]

@@ -45,7 +45,8 @@ def results_table(results: Mapping[str, Any]) -> str:
         return "\n".join([*stage1_curves_table(results), "", *budget_rule_lines(results.get("budget_rule") or {})])
     lines = [
         f"Held-out logs of a `vision` world: {w['test_scenes']} scenes ({w['train_scenes']} training scenes); "
-        f"open-loop metrics (not PDMS), mean over {len(s['sampling_seeds'])} sampling seeds, "
+        f"open-loop metrics (not PDMS), mean over {len(s['sampling_seeds'])} sampling seeds"
+        f"{' (each scene its own noise)' if s.get('open_loop_noise') == 'per_scene' else ''}, "
         f"[95% t-interval over {len(s['training_seeds'])} training seeds].",
         "",
         "ADE [m] (lower is better):",

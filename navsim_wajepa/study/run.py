@@ -213,13 +213,19 @@ def stage1_name(overrides: Dict[str, Any]) -> str:
     return "_".join(f"{k}-{v}" for k, v in sorted(overrides.items())) or "paper"
 
 
-def sample_test(agent: WAJEPAAgent, data: StudyData, seeds: Sequence[int]) -> np.ndarray:
-    """``[S, N, 8, 3]`` trajectories of every held-out scene for every sampling seed."""
+def sample_test(agent: WAJEPAAgent, data: StudyData, seeds: Sequence[int], noise: str = "shared") -> np.ndarray:
+    """``[S, N, 8, 3]`` trajectories of every held-out scene for every sampling seed; ``noise`` is
+    ``StudySettings.open_loop_noise`` (``per_scene``: held-out scene i draws its own noise per seed)."""
     agent.eval()
     # 16 scenes x 10 seeds at a time: the same trajectories as any other batching (seeds are per scene), in
     # activations that stay in a CPU's caches
     loader = torch.utils.data.DataLoader(data.test_set, batch_size=16, shuffle=False)
-    out = [agent.sample_trajectories(features, list(seeds)).numpy() for features, _ in loader]
+    out, first = [], 0
+    for features, _ in loader:
+        size = len(features["ego_state"])
+        scenes = list(range(first, first + size)) if noise == "per_scene" else None  # held-out scene indices
+        out.append(agent.sample_trajectories(features, list(seeds), scene_seeds=scenes).numpy())
+        first += size
     return np.transpose(np.concatenate(out), (1, 0, 2, 3)).astype(np.float64)
 
 
@@ -404,11 +410,11 @@ class StudyRunner:
         pl.seed_everything(seed, workers=True)  # the agent's initial weights depend on this cell's seed alone
         agent = WAJEPAAgent(SAMPLING, agent_config(s, p, self.stats, stage1_checkpoint))
         recorder = LossRecorder()
-        curve_cb = CurveRecorder(s.curve, lambda a: self._groups_of(sample_test(a, self.data, s.curve_seeds)),
+        curve_cb = CurveRecorder(s.curve, lambda a: self._groups_of(sample_test(a, self.data, s.curve_seeds, s.open_loop_noise)),
                                  checkpoint_dir=folder / "curve_checkpoints" if self.keep_curve_checkpoints else None)
         train_agent(agent, self.data.train_set, max_epochs=100_000, max_steps=s.stage2_steps, batch_size=s.batch_size,
                     seed=seed, progress=False, output_dir=folder, extra_callbacks=[recorder, curve_cb])
-        return sample_test(agent, self.data, s.sampling_seeds), curve_cb.points, recorder.losses
+        return sample_test(agent, self.data, s.sampling_seeds, s.open_loop_noise), curve_cb.points, recorder.losses
 
     def _collect(self, cell: Cell) -> None:
         record = self.store.read(cell.name)

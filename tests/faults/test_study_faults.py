@@ -55,6 +55,9 @@ ROWS = [
     (["--set", "agent.encoder_overrides.patch_size=5"], "patch_size must be a positive integer dividing"),
     (["--set", "agent.future_objective=diffusion"], "future_objective must be one of"),
     (["--set", "stage1_optim.lr_encoder=[1"], "is not YAML"),
+    (["--train-logs", "0"], "--train-logs"),
+    (["--train-logs", "many"], "--train-logs"),
+    (["--open-loop-noise", "fresh"], "--open-loop-noise"),
 ]
 
 
@@ -104,6 +107,23 @@ def test_resume_with_other_settings_names_every_difference_and_touches_nothing(t
     assert _files(out) == before
     record = json.loads((out / "runs" / "cv" / "seed_0" / "cell.json").read_text())
     assert record["fingerprint"]["stage2_steps"] == 70
+
+
+def test_resume_with_more_training_logs_or_other_noise_is_refused_naming_them(tmp_path, capsys):
+    out = tmp_path / "study"
+    _done_cell(out, StudySettings.quick())
+    before = _files(out)
+    code, err = _run(["--quick", "--out", out, "--no-progress", "--resume", "--train-logs", "7",
+                      "--open-loop-noise", "per_scene"], capsys)
+    assert code == 2 and "train_logs: 6 -> 7" in err and "open_loop_noise: None -> 'per_scene'" in err
+    assert _files(out) == before
+
+
+def test_a_setting_added_later_leaves_older_folders_resumable_at_the_value_they_computed_with():
+    shared = settings_fingerprint(StudySettings.quick().to_dict())
+    assert "open_loop_noise" not in shared  # what a folder written before the setting existed recorded
+    per_scene = settings_fingerprint(StudySettings.quick().with_overrides(open_loop_noise="per_scene").to_dict())
+    assert per_scene["open_loop_noise"] == "per_scene" and fingerprint_digest(per_scene) != fingerprint_digest(shared)
 
 
 @pytest.mark.parametrize("argv, named", [(["--training-seeds", "0,a"], "--training-seeds"),
