@@ -4,6 +4,7 @@ scores what HUGSIM would give it."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import sys
@@ -142,30 +143,34 @@ def _server(kind, world, episode_dir, client):
     return server, server.sim.observation
 
 
-def _launch(episode_dir, checkpoint, log):
+@contextlib.contextmanager
+def _launched_client(episode_dir, checkpoint):
+    """The client as HUGSIM launches it (``zsh <script> <cuda id> <episode folder>``), its output in the
+    episode's ``output.txt``; killed on the way out if it has not exited by then."""
     import subprocess
 
     from navsim_wajepa.closed_loop.drive import CLIENT_SCRIPT
 
-    episode_dir.mkdir(parents=True, exist_ok=True)  # HUGSIM runs: zsh <script> <cuda id> <episode folder>
-    return subprocess.Popen(["sh", str(CLIENT_SCRIPT), "0", str(episode_dir)], stdout=log, stderr=log,
-                            env=_client_env(checkpoint))
+    episode_dir.mkdir(parents=True, exist_ok=True)
+    with open(episode_dir / "output.txt", "w") as log:
+        process = subprocess.Popen(["sh", str(CLIENT_SCRIPT), "0", str(episode_dir)], stdout=log, stderr=log,
+                                   env=_client_env(checkpoint))
+        try:
+            yield process
+        finally:
+            if process.poll() is None:
+                process.kill()
+                process.wait()
 
 
 @pytest.mark.parametrize("kind", ["fake", "world"])
 def test_the_launched_client_answers_every_observation_with_a_plan_and_exits_on_done(kind, world, checkpoint, tmp_path):
     episode = tmp_path / "scene-0001_easy_00"
-    episode.mkdir()
-    with open(episode / "output.txt", "w") as log:
-        process = _launch(episode, checkpoint, log)
-        try:
-            server, _ = _server(kind, world, episode, process)
-            plans = [server.exchange() for _ in range(12)]  # 12 steps: the history fills and moves on
-            server.send_done()
-            assert process.wait(timeout=100) == 0
-        finally:
-            if process.poll() is None:
-                process.kill()
+    with _launched_client(episode, checkpoint) as process:
+        server, _ = _server(kind, world, episode, process)
+        plans = [server.exchange() for _ in range(12)]  # 12 steps: the history fills and moves on
+        server.send_done()
+        assert process.wait(timeout=100) == 0
     output = (episode / "output.txt").read_text()
     assert all(p is not None for p in plans), output[-3000:]
     for plan in plans:
@@ -176,22 +181,16 @@ def test_the_launched_client_answers_every_observation_with_a_plan_and_exits_on_
 @pytest.mark.parametrize("kind", ["fake", "world"])
 def test_an_internal_error_is_answered_with_none_and_the_client_keeps_serving(kind, world, checkpoint, tmp_path):
     episode = tmp_path / "scene-0002_hard_00"
-    episode.mkdir()
-    with open(episode / "output.txt", "w") as log:
-        process = _launch(episode, checkpoint, log)
-        try:
-            server, observation = _server(kind, world, episode, process)
-            server.send(observation())
-            assert server.receive_plan() is not None
-            server.send((observation()[0], {"command": 2}))  # an info without ego_box
-            assert server.receive_plan() is None  # answered, not silent
-            server.send(observation())
-            assert server.receive_plan() is not None
-            server.send_done()
-            assert process.wait(timeout=100) == 0
-        finally:
-            if process.poll() is None:
-                process.kill()
+    with _launched_client(episode, checkpoint) as process:
+        server, observation = _server(kind, world, episode, process)
+        server.send(observation())
+        assert server.receive_plan() is not None
+        server.send((observation()[0], {"command": 2}))  # an info without ego_box
+        assert server.receive_plan() is None  # answered, not silent
+        server.send(observation())
+        assert server.receive_plan() is not None
+        server.send_done()
+        assert process.wait(timeout=100) == 0
     assert "ego_box" in (episode / "wajepa_client_errors.log").read_text()
 
 

@@ -177,8 +177,9 @@ class Worlds:
 
 
 def client_env(spec: PlannerSpec, threads: int) -> Dict[str, str]:
-    """The environment ``scripts/hugsim_client.sh`` reads, for ``spec``'s agent (nothing inherited from ours)."""
-    env = {k: v for k, v in os.environ.items() if k not in ("WAJEPA_CHECKPOINT", "WAJEPA_CONFIG_DIR")}
+    """The environment ``scripts/hugsim_client.sh`` reads, for ``spec``'s agent: every ``WAJEPA_*`` variable
+    of ours is dropped (the script's settings are the spec's alone, never the caller's shell's)."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("WAJEPA_")}
     env.update(WAJEPA_AGENT_CONFIG=spec.agent_config, WAJEPA_PYTHON=sys.executable, WAJEPA_OVERRIDES=" ".join(spec.overrides),
                WAJEPA_DEVICE="cpu", OMP_NUM_THREADS=str(threads),
                PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))

@@ -85,6 +85,19 @@ def test_quick_keeps_every_planner_and_only_its_first_training_seed():
     assert [p.label for p in first_seeds(specs)] == ["expert", "wajepa-seed1", "blind-seed2", "cv"]
 
 
+def test_a_callers_wajepa_variables_never_reach_the_launched_client(monkeypatch):
+    from navsim_wajepa.closed_loop.drive import client_env
+
+    for name, value in (("WAJEPA_SEED", "7"), ("WAJEPA_CHECKPOINT", "/theirs.ckpt"), ("WAJEPA_COMMAND", "straight"),
+                        ("WAJEPA_CONFIG_DIR", "/their_configs"), ("UNRELATED", "kept")):
+        monkeypatch.setenv(name, value)
+    env = client_env(PlannerSpec("cv", agent_config="constant_velocity_agent"), threads=1)
+    assert not {"WAJEPA_SEED", "WAJEPA_CHECKPOINT", "WAJEPA_COMMAND", "WAJEPA_CONFIG_DIR"} & set(env)
+    assert env["UNRELATED"] == "kept" and env["WAJEPA_AGENT_CONFIG"] == "constant_velocity_agent"
+    mine = client_env(PlannerSpec("w", checkpoint="/mine.ckpt", config_dir="/mine"), threads=2)
+    assert (mine["WAJEPA_CHECKPOINT"], mine["WAJEPA_CONFIG_DIR"], mine["OMP_NUM_THREADS"]) == ("/mine.ckpt", "/mine", "2")
+
+
 def test_a_killed_run_resumes_without_redoing_the_episodes_it_finished(world, tmp_path):
     argv = [sys.executable, "-c", "import sys; from navsim_wajepa.closed_loop.drive import closed_loop_cli; "
             "sys.exit(closed_loop_cli())", "run", "--world", str(world), "--split", "cl_a", "--planners", "expert,cv",
