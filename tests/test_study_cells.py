@@ -51,6 +51,45 @@ def test_cells_of_other_settings_are_refused_with_the_differences_named(tmp_path
         other.check_compatible()
 
 
+def test_a_done_cell_is_kept_when_only_settings_it_never_reads_differ(tmp_path):
+    from navsim_wajepa.study.run import settings_not_read
+
+    ran = StudySettings.quick().with_overrides(stage2_steps=70, mlp_steps=300)
+    for name in ("ego_mlp/seed_0", "blind/seed_0", "stage1_blind-True/seed_0"):
+        store = CellStore(tmp_path / "runs", settings_fingerprint(ran.to_dict()), settings_not_read)
+        store.start(name)
+        store.finish(name, {"kind": "planner", "groups": {}})
+
+    def check(**changed):
+        CellStore(tmp_path / "runs", settings_fingerprint(ran.with_overrides(**changed).to_dict()),
+                  settings_not_read).check_compatible()
+
+    check(planners=("cv",))  # nothing any cell reads
+    with pytest.raises(StudyStateError, match=r"blind/seed_0.*stage2_steps: 70 -> 80"):
+        check(stage2_steps=80)  # the MLP and Stage-1 cells do not read it, blind does
+    with pytest.raises(StudyStateError, match=r"ego_mlp/seed_0.*mlp_steps: 300 -> 400"):
+        check(mlp_steps=400)  # only the MLP reads it
+    with pytest.raises(StudyStateError, match="train_logs: 6 -> 7"):
+        check(train_logs=7)  # every cell reads its world
+    store = CellStore(tmp_path / "runs", settings_fingerprint(ran.with_overrides(stage2_steps=80).to_dict()),
+                      lambda name: settings_not_read(name) if name != "blind/seed_0" else ("stage2_steps",))
+    store.check_compatible()  # with blind's Stage-2 budget declared unread, every cell is kept
+    assert settings_not_read("no_such_planner/seed_0") == ()  # an unknown cell reads everything
+
+
+def test_a_recorded_checkpoint_is_found_in_a_moved_study_folder(tmp_path):
+    store = CellStore(tmp_path / "moved" / "runs", {})
+    here = store.folder("stage1_paper/seed_0") / "checkpoints" / "last.ckpt"
+    recorded = "/gone/study/runs/stage1_paper/seed_0/checkpoints/last.ckpt"
+    assert store.resolve("stage1_paper/seed_0", recorded) == here  # not there either: this folder's path
+    here.parent.mkdir(parents=True)
+    here.write_bytes(b"ckpt")
+    assert store.resolve("stage1_paper/seed_0", recorded) == here
+    elsewhere = tmp_path / "mine.ckpt"
+    elsewhere.write_bytes(b"ckpt")
+    assert store.resolve("stage1_paper/seed_0", str(elsewhere)) == elsewhere  # outside any cell folder: as recorded
+
+
 def test_stage1_cells_come_first_and_are_shared_by_the_planners_that_start_from_them():
     settings = StudySettings.quick().with_overrides(training_seeds=(0, 1))
     cells = study_cells(settings)

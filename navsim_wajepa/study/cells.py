@@ -6,9 +6,11 @@ atomically, after the cell's arrays (``cell.npz``: its predictions on the held-o
 killed study leaves either a whole cell or a cell without a record, which ``--resume`` redoes from
 the start. Nothing of a done cell is recomputed.
 
-Every record carries the fingerprint of the settings that shaped it (everything in ``StudySettings``
-but the list of planners and training seeds, which only choose *which* cells run). Resuming with other
-settings is an error that names the differences, never a silent mix of two protocols.
+Every record carries the fingerprint of the study's settings (everything in ``StudySettings`` but the
+list of planners and training seeds, which only choose *which* cells run). Resuming with other settings
+that a done cell reads is an error that names the differences, never a silent mix of two protocols; the
+settings a kind of cell never reads (``protocol.SETTINGS_NOT_READ``) may differ, so a done cell can also
+be copied into another study folder of the same world and is taken as done there.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import io
 import json
 import shutil
 from pathlib import Path
-from typing import Any, Dict, List, Mapping, Optional
+from typing import Any, Callable, Collection, Dict, List, Mapping, Optional
 
 import numpy as np
 
@@ -52,13 +54,21 @@ def differences(saved: Mapping[str, Any], wanted: Mapping[str, Any]) -> List[str
     return [f"{k}: {saved.get(k)!r} -> {wanted.get(k)!r}" for k in keys if saved.get(k) != wanted.get(k)]
 
 
+def _read_by(fingerprint: Mapping[str, Any], not_read: Collection[str]) -> Dict[str, Any]:
+    """The part of ``fingerprint`` a cell that never reads ``not_read`` depends on."""
+    return {k: v for k, v in fingerprint.items() if k not in set(not_read)}
+
+
 class CellStore:
     """The cells of one study under ``runs_dir``, all with one settings fingerprint."""
 
-    def __init__(self, runs_dir: Path, fingerprint: Mapping[str, Any]):
+    def __init__(self, runs_dir: Path, fingerprint: Mapping[str, Any],
+                 not_read: Optional[Callable[[str], Collection[str]]] = None):
+        """``not_read(name)``: the settings cell ``name`` never reads (default: none; it reads them all)."""
         self.runs = Path(runs_dir)
         self.fingerprint = dict(fingerprint)
         self.digest = fingerprint_digest(self.fingerprint)
+        self.not_read = not_read or (lambda name: ())
 
     def folder(self, name: str) -> Path:
         return self.runs / name
@@ -79,8 +89,11 @@ class CellStore:
                 raise StudyStateError(f"{path}: 'fingerprint_digest' is {saved.get('fingerprint_digest')!r} but its "
                                       f"'fingerprint' hashes to {fingerprint_digest(recorded)!r}; the record contradicts "
                                       "itself (edited?), so neither says which settings computed it")
-            if saved.get("fingerprint_digest") != self.digest:
-                diff = differences(saved.get("fingerprint", {}), self.fingerprint)
+            if saved.get("fingerprint_digest") == self.digest:
+                continue
+            diff = differences(_read_by(recorded if isinstance(recorded, dict) else {}, self.not_read(name)),
+                               _read_by(self.fingerprint, self.not_read(name)))
+            if diff or not isinstance(recorded, dict):
                 raise StudyStateError(
                     f"{self.folder(name) / RECORD} was computed with other study settings ({'; '.join(diff) or 'unknown'}): "
                     "resume with the settings it was run with, or use another --out")
@@ -117,6 +130,21 @@ class CellStore:
 
     def read(self, name: str) -> Dict[str, Any]:
         return json.loads((self.folder(name) / RECORD).read_text())
+
+    def resolve(self, name: str, recorded: str) -> Path:
+        """A path that cell ``name`` recorded (e.g. its checkpoint), in this folder: a record keeps the absolute
+        path of where it ran, and a study folder that was moved, or a cell copied from another study, has the
+        file under its own ``runs/<name>/``."""
+        path = Path(recorded)
+        parts = path.parts
+        cell = tuple(Path(name).parts)
+        for i in range(len(parts) - len(cell), -1, -1):
+            if parts[i:i + len(cell)] == cell:
+                here = self.folder(name).joinpath(*parts[i + len(cell):])
+                if here.exists() or not path.exists():
+                    return here
+                break
+        return path
 
     def arrays(self, name: str) -> Dict[str, np.ndarray]:
         path = self.folder(name) / ARRAYS

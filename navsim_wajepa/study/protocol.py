@@ -68,6 +68,22 @@ def planner(key: str) -> Planner:
 
 OPEN_LOOP_NOISE = ("shared", "per_scene")
 
+# The settings a kind of cell never reads. A done cell is kept by ``--resume``, or taken over from another
+# study folder of the same world, when every *other* setting agrees: a blind cell does not depend on the
+# MLPs' budget, nor an MLP cell on Stage 2's. Every setting not listed here is read (a new one is, until
+# it is listed).
+_MLP = ("mlp_steps", "mlp_batch_size", "mlp_curve")
+_STAGE1 = ("stage1_steps", "stage1_optim", "stage1_curve", "stage1_curve_clips")
+_STAGE2 = ("stage2_steps", "curve", "curve_seeds", "sampling_seeds", "open_loop_noise")
+_PROBE = ("probe_steps",)
+SETTINGS_NOT_READ: Dict[str, Tuple[str, ...]] = {
+    "constant_velocity": _MLP + _STAGE1 + _STAGE2 + _PROBE + ("batch_size",),
+    "mlp": _STAGE1 + _STAGE2 + _PROBE + ("batch_size",),
+    "wajepa": _MLP + _PROBE,  # a WA-JEPA planner reads its Stage-1 cell's settings too
+    "stage1": _MLP + _STAGE2 + _PROBE,
+    "probe": _MLP + _STAGE2,
+}
+
 
 @dataclass(frozen=True)
 class StudySettings:

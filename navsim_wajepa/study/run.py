@@ -49,7 +49,7 @@ from .cells import CellStore, StudyStateError, settings_fingerprint
 from .curves import CurveRecorder, Stage1CurveRecorder, budget_step, curve_summary, stage1_curve_summary
 from .metrics import goal_checks, group_masks, group_values, over_training_seeds, per_scene_metrics
 from .probe import probe_features, probe_goal, probe_summary
-from .protocol import Planner, StudySettings, planner
+from .protocol import PLANNER_KEYS, SETTINGS_NOT_READ, Planner, StudySettings, planner
 
 TRAIN_SPLIT, TEST_SPLIT = "study_train", "study_test"
 SAMPLING = TrajectorySampling(time_horizon=4, interval_length=0.5)
@@ -276,6 +276,16 @@ def study_cells(settings: StudySettings) -> List[Cell]:
     return stage1 + planners + probes
 
 
+def settings_not_read(name: str):
+    """The settings cell ``name`` (``stage1_paper/seed_0``, ``probe_blind/seed_1``, ``ego_mlp/seed_2``) never reads."""
+    head = name.split("/")[0]
+    if head.startswith("stage1_"):
+        return SETTINGS_NOT_READ["stage1"]
+    if head.startswith("probe_"):
+        return SETTINGS_NOT_READ["probe"]
+    return SETTINGS_NOT_READ[planner(head).kind] if head in PLANNER_KEYS else ()
+
+
 class StudyRunner:
     """Trains and evaluates every planner of ``settings`` for every training seed, one cell at a time
     (``cells.py``): a done cell is read back, never recomputed, and ``resume`` continues a stopped study."""
@@ -285,7 +295,7 @@ class StudyRunner:
         self.out, self.settings, self.progress = Path(out_dir), settings, progress
         self.resume, self.jobs, self.keep_curve_checkpoints = resume, max(1, int(jobs)), keep_curve_checkpoints
         self.root = self.out / "world"
-        self.store = CellStore(self.out / "runs", settings_fingerprint(settings.to_dict()))
+        self.store = CellStore(self.out / "runs", settings_fingerprint(settings.to_dict()), settings_not_read)
         self.timings: Dict[str, float] = {}
         self.runs: Dict[str, List[Dict[str, Any]]] = {}
         self.predictions: Dict[str, Dict[int, np.ndarray]] = {}  # planner -> training seed -> [S, N, 8, 3]
@@ -363,7 +373,7 @@ class StudyRunner:
             record = {"kind": "stage1", "seed": cell.seed, "checkpoint": result["checkpoint"], "losses": result["losses"],
                       "curve": result["curve"]}
         else:
-            checkpoint = self.store.read(cell.stage1)["checkpoint"] if cell.stage1 else None
+            checkpoint = self._stage1_checkpoint(cell.stage1) if cell.stage1 else None
             preds, curve, losses = self._train_and_predict(planner(cell.planner), cell.seed, checkpoint, folder)
             record = {"kind": "planner", "planner": cell.planner, "training_seed": cell.seed,
                       "groups": self._groups_of(preds), "curve": curve, "losses": losses}
@@ -374,7 +384,7 @@ class StudyRunner:
         """The frozen-feature probe of one encoder (``probe.py``): a Stage-1 checkpoint, or random weights."""
         pl.seed_everything(cell.seed, workers=True)
         if cell.stage1 is not None:
-            model = Stage1Module.load_model(self.store.read(cell.stage1)["checkpoint"])
+            model = Stage1Module.load_model(self._stage1_checkpoint(cell.stage1))
         else:
             model = WAJEPAAgent(SAMPLING, agent_config(self.settings, planner("no_stage1"), self.stats, None)).model
         if self._probe_cameras is None:  # read once, for the first probe cell of this process
@@ -383,6 +393,9 @@ class StudyRunner:
         train_cameras, test_cameras = self._probe_cameras
         return probe_features(model, train_cameras, self.data.train_tags, test_cameras, self.data.test_tags,
                               steps=self.settings.probe_steps, seed=cell.seed)
+
+    def _stage1_checkpoint(self, name: str) -> str:
+        return str(self.store.resolve(name, self.store.read(name)["checkpoint"]))
 
     def _groups_of(self, preds: np.ndarray) -> Dict[str, Dict[str, Optional[float]]]:
         scene = per_scene_metrics(preds, self.data.ground_truth, self.data.boxes, self.data.polygons)
@@ -422,7 +435,7 @@ class StudyRunner:
             self.probes.setdefault(cell.planner, []).append(record["scores"])
             return
         if cell.kind == "stage1":
-            self.stage1[cell.name[len("stage1_"):]] = {"checkpoint": record["checkpoint"], "losses": record["losses"],
+            self.stage1[cell.name[len("stage1_"):]] = {"checkpoint": self._stage1_checkpoint(cell.name), "losses": record["losses"],
                                                        "curve": record.get("curve") or []}
             return
         self.runs.setdefault(cell.planner, []).append({"training_seed": cell.seed, "groups": record["groups"]})

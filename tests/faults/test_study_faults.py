@@ -27,10 +27,10 @@ def _files(root):
     return {str(p): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()} if root.exists() else {}
 
 
-def _done_cell(out, settings):
+def _done_cell(out, settings, name="cv/seed_0"):
     store = CellStore(out / "runs", settings_fingerprint(settings.to_dict()))
-    store.start("cv/seed_0")
-    store.finish("cv/seed_0", {"kind": "planner", "groups": {}})
+    store.start(name)
+    store.finish(name, {"kind": "planner", "groups": {}})
 
 
 ROWS = [
@@ -100,18 +100,18 @@ def test_a_folder_with_done_cells_needs_resume(tmp_path, capsys):
 
 def test_resume_with_other_settings_names_every_difference_and_touches_nothing(tmp_path, capsys):
     out = tmp_path / "study"
-    _done_cell(out, StudySettings.quick().with_overrides(stage2_steps=70))
+    _done_cell(out, StudySettings.quick().with_overrides(stage2_steps=70), "no_stage1/seed_0")
     before = _files(out)
     code, err = _run(["--quick", "--out", out, "--no-progress", "--resume", "--stage2-steps", "80"], capsys)
     assert code == 2 and "stage2_steps: 70 -> 80" in err and "cell.json" in err
     assert _files(out) == before
-    record = json.loads((out / "runs" / "cv" / "seed_0" / "cell.json").read_text())
+    record = json.loads((out / "runs" / "no_stage1" / "seed_0" / "cell.json").read_text())
     assert record["fingerprint"]["stage2_steps"] == 70
 
 
 def test_resume_with_more_training_logs_or_other_noise_is_refused_naming_them(tmp_path, capsys):
     out = tmp_path / "study"
-    _done_cell(out, StudySettings.quick())
+    _done_cell(out, StudySettings.quick(), "no_stage1/seed_0")
     before = _files(out)
     code, err = _run(["--quick", "--out", out, "--no-progress", "--resume", "--train-logs", "7",
                       "--open-loop-noise", "per_scene"], capsys)
