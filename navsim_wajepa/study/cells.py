@@ -56,7 +56,8 @@ def differences(saved: Mapping[str, Any], wanted: Mapping[str, Any]) -> List[str
 
 def _read_by(fingerprint: Mapping[str, Any], not_read: Collection[str]) -> Dict[str, Any]:
     """The part of ``fingerprint`` a cell that never reads ``not_read`` depends on."""
-    return {k: v for k, v in fingerprint.items() if k not in set(not_read)}
+    skipped = set(not_read)
+    return {k: v for k, v in fingerprint.items() if k not in skipped}
 
 
 class CellStore:

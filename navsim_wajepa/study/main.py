@@ -15,7 +15,7 @@ import torch
 from ..fileio import check_output_dir
 from .cells import StudyStateError
 from .curves import curve_steps
-from .protocol import PLANNER_KEYS, StudySettings, planner
+from .protocol import OPEN_LOOP_NOISE, PLANNER_KEYS, StudySettings, planner
 from .run import StudyRunner
 
 
@@ -147,7 +147,7 @@ def study_cli(argv: Optional[List[str]] = None) -> int:
     parser.add_argument("--curve-seeds", default=None, metavar="SEEDS",
                         help="sampling seeds each curve point is measured with (default 0; the final evaluation uses "
                              "every sampling seed)")
-    parser.add_argument("--open-loop-noise", choices=("shared", "per_scene"), default=None,
+    parser.add_argument("--open-loop-noise", choices=OPEN_LOOP_NOISE, default=None,
                         help="noise of the open-loop evaluation: 'shared' (default; every held-out scene of seed k draws "
                              "the same noise, as the agent in NAVSIM) or 'per_scene' (each scene its own: the same "
                              "expected error, measured with far less variance)")

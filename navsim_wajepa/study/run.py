@@ -435,7 +435,8 @@ class StudyRunner:
             self.probes.setdefault(cell.planner, []).append(record["scores"])
             return
         if cell.kind == "stage1":
-            self.stage1[cell.name[len("stage1_"):]] = {"checkpoint": self._stage1_checkpoint(cell.name), "losses": record["losses"],
+            self.stage1[cell.name[len("stage1_"):]] = {"checkpoint": str(self.store.resolve(cell.name, record["checkpoint"])),
+                                                       "losses": record["losses"],
                                                        "curve": record.get("curve") or []}
             return
         self.runs.setdefault(cell.planner, []).append({"training_seed": cell.seed, "groups": record["groups"]})
