@@ -357,3 +357,18 @@ def test_a_stage1_only_report_shows_the_stage1_curve_and_the_budget_the_rule_rea
     assert "**400 steps**" in table and "ADE [m]" not in table and "Goals" not in table
     results["budget_rule"] = {"stage2_steps": None}
     assert "**not found**" in results_table(results)
+
+
+def test_the_curve_table_names_sampling_seeds_only_when_a_sampled_planner_has_a_curve():
+    from navsim_wajepa.study.report import curves_table
+
+    curve = {"steps": [100, 200], "samples": [1600, 3200], "converged": [True],
+             "groups": {"all": [{"mean": 1.0, "low": 0.9, "high": 1.1, "n": 1}] * 2}}
+    results = {"settings": {"curve_seeds": [0, 1, 2]}, "planners": {"ego_mlp": {"label": "ego-status MLP"},
+                                                                   "blind": {"label": "WA-JEPA blind"}},
+               "curves": {"ego_mlp": curve}}
+    header = curves_table(results)[0]
+    assert "deterministic planners, no sampling" in header and "[0, 1, 2]" not in header
+    results["curves"]["blind"] = curve
+    header = curves_table(results)[0]
+    assert "WA-JEPA's sampling seeds [0, 1, 2]" in header

@@ -14,6 +14,7 @@ import numpy as np
 from ..fileio import atomic_write_text
 from ..world.situations import situation_tags, vision_situations
 from .metrics import METRIC_LABELS, group_names
+from .protocol import planner as planner_spec
 
 
 def interval_cell(stats: Optional[Mapping[str, Any]], decimals: int = 2) -> str:
@@ -90,8 +91,10 @@ def curves_table(results: Mapping[str, Any], group: str = "all") -> List[str]:
     """Held-out ADE at every curve point, and whether each training seed's curve has converged."""
     from .curves import CONVERGED_CHANGE
 
-    seeds = results["settings"]["curve_seeds"]
-    lines = [f"Learning curves: held-out ADE [m] on {group} scenes at each curve point (sampling seeds {seeds}); "
+    sampled = [key for key in results["curves"] if planner_spec(key).kind == "wajepa"]
+    noise = (f"WA-JEPA's sampling seeds {results['settings']['curve_seeds']}, the other planners deterministic"
+             if sampled else "deterministic planners, no sampling")
+    lines = [f"Learning curves: held-out ADE [m] on {group} scenes at each curve point ({noise}); "
              f"converged: ADE changed by less than {CONVERGED_CHANGE:.0%} between the last two points.", ""]
     for key, curve in results["curves"].items():
         lines.append(_curve_line(results["planners"][key]["label"], curve, group, 2))
