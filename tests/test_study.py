@@ -119,3 +119,26 @@ def test_study_world_holds_out_logs_of_another_world_seed(quick_study):
     assert all("_s0_" in name for name in train) and all("_s1_" in name for name in test)
     situations = json.loads((world / "synthetic_world" / "study_test" / "situations.json").read_text())
     assert situations["scenario_mix"] == "vision"
+
+
+def test_pdms_scores_the_agents_own_noise_when_the_open_loop_measure_drew_noise_per_scene(quick_study):
+    """NAVSIM's agent gives every scene of sampling seed k the same noise (EC compares consecutive scenes' plans),
+    so a study whose open-loop measure drew per-scene noise hands NAVSIM its final checkpoint's shared-noise
+    samples: here they must equal what the quick study (shared noise) sampled from the same weights."""
+    from navsim_wajepa.study.cells import StudyStateError
+    from navsim_wajepa.study.run import StudyRunner, sample_test
+
+    runner = StudyRunner(quick_study, StudySettings.quick().with_overrides(open_loop_noise="per_scene"), progress=False,
+                         resume=True)
+    runner.prepare()
+    cell = runner.store.arrays("blind/seed_0")["predictions"]  # sampled with the agent's shared noise
+    again = runner.agent_predictions("blind", 0)
+    np.testing.assert_allclose(again, cell, rtol=1e-5, atol=1e-5)
+    per_scene = sample_test(runner.final_agent("blind", 0), runner.data, runner.settings.sampling_seeds, "per_scene")
+    assert not np.allclose(per_scene, cell, atol=1e-3)  # what the open-loop measure would have handed NAVSIM
+    runner.predictions = {"ego_mlp": {0: runner.store.arrays("ego_mlp/seed_0")["predictions"]}}
+    assert runner.agent_predictions("ego_mlp", 0) is runner.predictions["ego_mlp"][0]  # deterministic: unchanged
+    runner.settings = runner.settings.with_overrides(stage2_steps=61)
+    with pytest.raises(StudyStateError, match="step=61"):
+        runner.agent_predictions("blind", 0)
+

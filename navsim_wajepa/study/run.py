@@ -394,6 +394,29 @@ class StudyRunner:
         return probe_features(model, train_cameras, self.data.train_tags, test_cameras, self.data.test_tags,
                               steps=self.settings.probe_steps, seed=cell.seed)
 
+    def agent_predictions(self, key: str, seed: int) -> np.ndarray:
+        """``[S, N, 8, 3]``: what NAVSIM's agent returns on every held-out scene with each sampling seed, where
+        every scene of seed k starts from the same noise. These are what NAVSIM's PDMS scores. At
+        ``open_loop_noise="shared"`` they are the cell's own predictions; at ``"per_scene"`` the open-loop
+        measure drew each scene's own noise, so the cell's final checkpoint is sampled again with the agent's.
+        (EC compares consecutive scenes' plans, and independent noise per scene would lower it.)"""
+        if planner(key).kind != "wajepa" or self.settings.open_loop_noise == "shared":
+            return self.predictions[key][seed]
+        return sample_test(self.final_agent(key, seed), self.data, self.settings.sampling_seeds, "shared")
+
+    def final_agent(self, key: str, seed: int) -> WAJEPAAgent:
+        """A WA-JEPA cell's agent as its training ended: the Lightning checkpoint of its last Stage-2 step
+        (``epoch=E-step=S.ckpt``), loaded."""
+        folder = self.store.folder(f"{key}/seed_{seed}") / "checkpoints"
+        found = sorted(folder.glob(f"epoch=*-step={self.settings.stage2_steps}.ckpt"))
+        if len(found) != 1:
+            raise StudyStateError(f"{folder}: expected one checkpoint of step {self.settings.stage2_steps} "
+                                  f"(epoch=E-step={self.settings.stage2_steps}.ckpt), found {[f.name for f in found]}")
+        agent = WAJEPAAgent(SAMPLING, agent_config(self.settings, planner(key), self.stats, None),
+                            checkpoint_path=str(found[0]))
+        agent.initialize()
+        return agent
+
     def _stage1_checkpoint(self, name: str) -> str:
         return str(self.store.resolve(name, self.store.read(name)["checkpoint"]))
 
