@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any, Dict, List, Sequence
@@ -67,8 +68,14 @@ def score_planners(runner, seeds: Sequence[int]) -> Dict[str, Any]:
     split_config = f"synthetic_{TEST_SPLIT}"
     metric_cache = out / "metric_cache"
     common = _common_overrides(root, split_config, metric_cache)
-    if not metric_cache.is_dir():
+    if not metric_cache_complete(metric_cache):
+        if metric_cache.exists():  # ours, from a caching run that was stopped: NAVSIM would score its scenes alone
+            logger.warning("PDMS of the study: %s has no metadata CSV (an interrupted caching run); caching again", metric_cache)
+            shutil.rmtree(metric_cache)
         run_navsim_main(METRIC_CACHING_MODULE, common, out / "metric_caching.log", echo=False)
+        if not metric_cache_complete(metric_cache):
+            raise RuntimeError(f"NAVSIM's metric caching wrote no {metric_cache}/metadata/*_metadata_node_*.csv; "
+                               f"see {out / 'metric_caching.log'}")
     sampling = TrajectorySampling(time_horizon=4, interval_length=0.5)
     tokens = runner.data.test_tokens
     masks = group_masks(runner.data.test_tags)
@@ -99,6 +106,13 @@ def score_planners(runner, seeds: Sequence[int]) -> Dict[str, Any]:
         results[key] = {"runs": runs, "summary": summary, "sub_scores": sub_score_summary([r["sub_scores"] for r in runs])}
     return {"split": split_config, "sampling_seeds": list(seeds), "planners": results, "table": pdms_table(results),
             "sub_score_table": sub_score_table(results)}
+
+
+def metric_cache_complete(path: Path) -> bool:
+    """Whether NAVSIM's metric caching finished ``path``: it writes ``metadata/<name>_metadata_node_<k>.csv``
+    (nuPlan's ``save_cache_metadata``) after every scene is cached, and NAVSIM's ``MetricCacheLoader`` reads the
+    cache through that file. A folder without it is a caching run that was stopped part-way."""
+    return any((Path(path) / "metadata").glob("*_metadata_node_*.csv"))
 
 
 def per_token_rows(csv: Path) -> pd.DataFrame:

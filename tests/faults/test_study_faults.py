@@ -195,6 +195,41 @@ def test_the_study_pdms_reader_refuses_a_csv_that_wajepa_stats_refuses(tmp_path)
     assert str(csv) in str(error.value) and "more than once" in str(error.value)
 
 
+def test_an_interrupted_metric_caching_run_is_cached_again_not_scored(tmp_path, monkeypatch):
+    """A metric cache without NAVSIM's metadata CSV is a caching run that was stopped: NAVSIM would score the
+    scenes it reached and leave the others out, so the study removes its own partial cache and caches again."""
+    import shutil
+    from types import SimpleNamespace
+
+    from navsim_wajepa.study import pdms
+
+    root, out = tmp_path / "world", tmp_path / "study"
+    (root / "maps").mkdir(parents=True)
+    partial = out / "pdms" / "metric_cache"
+    (partial / "log_0001").mkdir(parents=True)
+    (partial / "log_0001" / "metric_cache.pkl").write_bytes(b"one scene of 564")
+    assert not pdms.metric_cache_complete(partial)
+    calls = []
+
+    def caching(module, overrides, log, echo):  # what NAVSIM's caching writes last
+        calls.append(module)
+        assert not (partial / "log_0001").exists()  # the partial cache was removed first
+        (partial / "metadata").mkdir(parents=True)
+        (partial / "metadata" / "metric_cache_metadata_node_0.csv").write_text("file_name\n")
+
+    monkeypatch.setattr(pdms, "run_navsim_main", caching)
+    monkeypatch.setattr(pdms, "_environment", lambda root: None)
+    runner = SimpleNamespace(root=root, out=out, predictions={}, data=SimpleNamespace(test_tokens=[], test_tags=[]))
+    pdms.score_planners(runner, seeds=[0])
+    assert calls == [pdms.METRIC_CACHING_MODULE] and pdms.metric_cache_complete(partial)
+    pdms.score_planners(runner, seeds=[0])
+    assert len(calls) == 1  # a complete cache is kept
+
+    monkeypatch.setattr(pdms, "run_navsim_main", lambda *a, **k: None)  # a caching run that wrote nothing
+    shutil.rmtree(partial)
+    with pytest.raises(RuntimeError, match="metadata"):
+        pdms.score_planners(runner, seeds=[0])
+
 def _edit_record(out, edit):
     path = out / "runs" / "cv" / "seed_0" / "cell.json"
     record = json.loads(path.read_text())
