@@ -153,6 +153,8 @@ def study_cli(argv: Optional[List[str]] = None) -> int:
                              "expected error, measured with far less variance)")
     parser.add_argument("--train-logs", type=int, default=None, metavar="N",
                         help="training logs of the study's world (default 36; quick 6); the held-out logs stay the same")
+    parser.add_argument("--probe-steps", type=int, default=None, metavar="N",
+                        help="optimiser steps of the frozen-feature probe (default 400; 0: no probe cells)")
     parser.add_argument("--stage1-curve", default=None, metavar="STEPS",
                         help="Stage-1 curve: the Stage-1 loss on held-out clips at these Stage-1 steps")
     parser.add_argument("--stage1-only", action="store_true",
@@ -211,6 +213,8 @@ def study_cli(argv: Optional[List[str]] = None) -> int:
             settings = settings.with_overrides(open_loop_noise=args.open_loop_noise)
         if args.train_logs is not None:
             settings = settings.with_overrides(train_logs=args.train_logs)
+        if args.probe_steps is not None:
+            settings = settings.with_overrides(probe_steps=args.probe_steps)
     except ValueError as error:
         parser.error(str(error))
     if args.stage1_only and (args.pdms or not any(planner(k).stage1 is not None for k in keys)):

@@ -152,6 +152,9 @@ class StudySettings:
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 option = "--" + name.replace("_", "-")
                 raise ValueError(f"{option} (StudySettings.{name}): expected a positive number of logs, got {value!r}")
+        if isinstance(self.probe_steps, bool) or not isinstance(self.probe_steps, int) or self.probe_steps < 0:
+            raise ValueError(f"--probe-steps (StudySettings.probe_steps): expected a number of optimiser steps >= 0 "
+                             f"(0: no probe), got {self.probe_steps!r}")
         for name, steps, budget in (("curve", self.curve, self.stage2_steps), ("mlp_curve", self.mlp_curve, self.mlp_steps),
                                     ("stage1_curve", self.stage1_curve, self.stage1_steps)):
             beyond = [s for s in steps if s > budget]

@@ -58,6 +58,8 @@ ROWS = [
     (["--train-logs", "0"], "--train-logs"),
     (["--train-logs", "many"], "--train-logs"),
     (["--open-loop-noise", "fresh"], "--open-loop-noise"),
+    (["--probe-steps", "-1"], "--probe-steps"),
+    (["--probe-steps", "few"], "--probe-steps"),
 ]
 
 
@@ -118,6 +120,17 @@ def test_resume_with_more_training_logs_or_other_noise_is_refused_naming_them(tm
     assert code == 2 and "train_logs: 6 -> 7" in err and "open_loop_noise: None -> 'per_scene'" in err
     assert _files(out) == before
 
+
+def test_resume_with_other_probe_steps_is_refused_for_a_done_probe_cell_alone(tmp_path, capsys):
+    probed = tmp_path / "probed"
+    _done_cell(probed, StudySettings.quick(), "probe_stage1/seed_0")
+    before = _files(probed)
+    code, err = _run(["--quick", "--out", probed, "--no-progress", "--resume", "--probe-steps", "0"], capsys)
+    assert code == 2 and "probe_steps: 100 -> 0" in err and _files(probed) == before
+    from navsim_wajepa.study.run import settings_not_read
+
+    assert "probe_steps" in settings_not_read("ego_mlp/seed_0") and "probe_steps" in settings_not_read("stage1_paper/seed_0")
+    assert "probe_steps" not in settings_not_read("probe_stage1/seed_0")
 
 def test_a_setting_added_later_leaves_older_folders_resumable_at_the_value_they_computed_with():
     shared = settings_fingerprint(StudySettings.quick().to_dict())
