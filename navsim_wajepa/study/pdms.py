@@ -3,9 +3,9 @@ scorer (needs the NAVSIM devkit; ``wajepa study --pdms``).
 
 Every planner's trajectories are the ones NAVSIM's agent returns with each sampling seed (every scene of seed
 k starts from the same noise): the open-loop evaluation's own at ``open_loop_noise="shared"``, the final
-checkpoint sampled again at ``"per_scene"`` (``StudyRunner.agent_predictions``). Each (planner, training seed, sampling seed) becomes a NAVSIM submission pickle that NAVSIM's
-``run_pdm_score_one_stage.py`` scores through the replay agent of ``wajepa score``
-(``scoring.replay.PrecomputedTrajectoryAgent``): NAVSIM does the scene selection, the PDM
+checkpoint sampled again at ``"per_scene"`` (``StudyRunner.agent_predictions``). Each (planner, training
+seed, sampling seed) becomes a NAVSIM submission pickle that NAVSIM's ``run_pdm_score_one_stage.py``
+scores through the replay agent of ``wajepa score`` (``scoring.replay.PrecomputedTrajectoryAgent``): NAVSIM does the scene selection, the PDM
 simulation and the scoring; nothing here re-implements a metric. A planner's PDMS is the mean over
 its sampling seeds, with the 95% t-interval over training seeds; per-situation PDMS comes from
 NAVSIM's per-token rows. The sub-scores (NC, DAC, DDC, TLC, EP, TTC, LK, HC, EC: whatever columns NAVSIM's
@@ -84,14 +84,14 @@ def score_planners(runner, seeds: Sequence[int]) -> Dict[str, Any]:
         runs = []
         for training_seed, preds in runner.predictions[key].items():
             chosen = [i for i, s in enumerate(runner.settings.sampling_seeds) if s in seeds] if preds.shape[0] > 1 else [0]
-            per_seed, agents = [], None
+            per_seed, scored = [], None
             for i in chosen:
                 run_dir = out / key / f"training_seed_{training_seed}" / f"sampling_seed_{i}"
                 csv = find_seed_csv(run_dir)
                 if csv is None:
-                    if agents is None:  # the agent's own noise, sampled once per cell and only when a seed is unscored
-                        agents = runner.agent_predictions(key, training_seed)
-                    trajectories = {t: Trajectory(agents[i, n].astype(np.float32), sampling) for n, t in enumerate(tokens)}
+                    if scored is None:  # the agent's own noise, sampled once per cell and only when a seed is unscored
+                        scored = runner.agent_predictions(key, training_seed)
+                    trajectories = {t: Trajectory(scored[i, n].astype(np.float32), sampling) for n, t in enumerate(tokens)}
                     submission = run_dir / "submission.pkl"
                     write_submission(submission, build_submission(trajectories, {}))
                     overrides = scoring_overrides(common, submission, run_dir) + [f"experiment_name=study_{key}"]
