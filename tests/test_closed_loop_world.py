@@ -398,3 +398,8 @@ def test_a_study_folder_gives_its_wajepa_checkpoints_and_mlp_cells_as_planners(w
     with pytest.raises(WorldSimError, match="could not be read"):
         StudyMLPAgent(tmp_path / "bad.pt")
     assert agent.inputs == "status+history"
+    # a cell whose checkpoints stop short of the last Stage-2 step is refused, not driven at an earlier step
+    (tmp_path / "runs" / "blind" / "seed_0" / "checkpoints" / "epoch=1-step=60.ckpt").rename(
+        tmp_path / "runs" / "blind" / "seed_0" / "checkpoints" / "epoch=0-step=30.ckpt")
+    with pytest.raises(WorldSimError, match=r"last Stage-2 step 60 .*epoch=0-step=30\.ckpt"):
+        study_planners(tmp_path)

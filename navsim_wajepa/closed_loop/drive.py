@@ -132,8 +132,9 @@ def study_planners(study: Path) -> Tuple[Path, str, List[PlannerSpec]]:
         if key in agent:
             base.append(f"config.{key}={agent[key]}")
     base += [f"+config.encoder_overrides.{k}={v}" for k, v in (agent.get("encoder_overrides") or {}).items()]
+    from ..study.cells import StudyStateError
     from ..study.protocol import PLANNER_KEYS
-    from ..study.run import MLP_WEIGHTS
+    from ..study.run import MLP_WEIGHTS, final_checkpoint
 
     specs = []
     for key in [k for k in PLANNER_KEYS if (study / "runs" / k).is_dir()]:
@@ -147,10 +148,14 @@ def study_planners(study: Path) -> Tuple[Path, str, List[PlannerSpec]]:
             continue
         switches = [f"config.{k}={json.dumps(v) if isinstance(v, bool) else v}" for k, v in p.agent.items()]
         for seed_dir in sorted((study / "runs" / key).glob("seed_*")):
-            checkpoints = sorted((seed_dir / "checkpoints").glob("*.ckpt"))
-            if checkpoints:
-                specs.append(PlannerSpec(key, int(seed_dir.name.split("_")[1]), "client", str(checkpoints[-1]),
-                                         tuple(base + switches)))
+            if not any((seed_dir / "checkpoints").glob("*.ckpt")):
+                continue  # a cell that has not trained yet
+            try:
+                checkpoint = final_checkpoint(seed_dir, settings["stage2_steps"])
+            except StudyStateError as error:
+                raise WorldSimError(f"--study {study}: {error}") from None
+            specs.append(PlannerSpec(key, int(seed_dir.name.split("_")[1]), "client", str(checkpoint),
+                                     tuple(base + switches)))
     return study / "world", TEST_SPLIT, specs
 
 

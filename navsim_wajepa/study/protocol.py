@@ -147,14 +147,13 @@ class StudySettings:
         if self.open_loop_noise not in OPEN_LOOP_NOISE:
             raise ValueError(f"--open-loop-noise (StudySettings.open_loop_noise): expected one of {OPEN_LOOP_NOISE}, "
                              f"got {self.open_loop_noise!r}")
-        for name in ("train_logs", "test_logs"):
+        for name, least, expected in (("train_logs", 1, "a positive number of logs"),
+                                      ("test_logs", 1, "a positive number of logs"),
+                                      ("probe_steps", 0, "a number of optimiser steps >= 0 (0: no probe)")):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            if isinstance(value, bool) or not isinstance(value, int) or value < least:
                 option = "--" + name.replace("_", "-")
-                raise ValueError(f"{option} (StudySettings.{name}): expected a positive number of logs, got {value!r}")
-        if isinstance(self.probe_steps, bool) or not isinstance(self.probe_steps, int) or self.probe_steps < 0:
-            raise ValueError(f"--probe-steps (StudySettings.probe_steps): expected a number of optimiser steps >= 0 "
-                             f"(0: no probe), got {self.probe_steps!r}")
+                raise ValueError(f"{option} (StudySettings.{name}): expected {expected}, got {value!r}")
         for name, steps, budget in (("curve", self.curve, self.stage2_steps), ("mlp_curve", self.mlp_curve, self.mlp_steps),
                                     ("stage1_curve", self.stage1_curve, self.stage1_steps)):
             beyond = [s for s in steps if s > budget]

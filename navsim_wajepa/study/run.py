@@ -286,6 +286,17 @@ def settings_not_read(name: str):
     return SETTINGS_NOT_READ[planner(head).kind] if head in PLANNER_KEYS else ()
 
 
+def final_checkpoint(cell: Path, stage2_steps: int) -> Path:
+    """A WA-JEPA cell's checkpoint as its training ended: ``<cell>/checkpoints/epoch=E-step=<stage2_steps>.ckpt``,
+    the only one of that step (a cell of another budget, or none, is refused, naming what was found)."""
+    folder = Path(cell) / "checkpoints"
+    found = sorted(folder.glob(f"epoch=*-step={stage2_steps}.ckpt"))
+    if len(found) != 1:
+        raise StudyStateError(f"{folder}: expected one checkpoint of the last Stage-2 step {stage2_steps} "
+                              f"(epoch=E-step={stage2_steps}.ckpt), found {[f.name for f in sorted(folder.glob('*.ckpt'))]}")
+    return found[0]
+
+
 class StudyRunner:
     """Trains and evaluates every planner of ``settings`` for every training seed, one cell at a time
     (``cells.py``): a done cell is read back, never recomputed, and ``resume`` continues a stopped study."""
@@ -407,13 +418,9 @@ class StudyRunner:
     def final_agent(self, key: str, seed: int) -> WAJEPAAgent:
         """A WA-JEPA cell's agent as its training ended: the Lightning checkpoint of its last Stage-2 step
         (``epoch=E-step=S.ckpt``), loaded."""
-        folder = self.store.folder(f"{key}/seed_{seed}") / "checkpoints"
-        found = sorted(folder.glob(f"epoch=*-step={self.settings.stage2_steps}.ckpt"))
-        if len(found) != 1:
-            raise StudyStateError(f"{folder}: expected one checkpoint of step {self.settings.stage2_steps} "
-                                  f"(epoch=E-step={self.settings.stage2_steps}.ckpt), found {[f.name for f in found]}")
+        checkpoint = final_checkpoint(self.store.folder(f"{key}/seed_{seed}"), self.settings.stage2_steps)
         agent = WAJEPAAgent(SAMPLING, agent_config(self.settings, planner(key), self.stats, None),
-                            checkpoint_path=str(found[0]))
+                            checkpoint_path=str(checkpoint))
         agent.initialize()
         return agent
 
@@ -560,5 +567,5 @@ def run_cells_in_workers(runner: StudyRunner, todo: Sequence[Cell]) -> None:
     bar.close()
 
 
-__all__ = ["StudyRunner", "StudyData", "Cell", "study_cells", "write_study_world", "TRAIN_SPLIT", "TEST_SPLIT",
+__all__ = ["StudyRunner", "final_checkpoint", "StudyData", "Cell", "study_cells", "write_study_world", "TRAIN_SPLIT", "TEST_SPLIT",
            "StudyStateError"]
