@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from navsim_wajepa.eval.baselines import train_ego_mlp
-from navsim_wajepa.study.cells import ARRAYS, RECORD, CellStore, StudyStateError, settings_fingerprint
+from navsim_wajepa.study.cells import ARRAYS, RECORD, RESUME, CellStore, StudyStateError, settings_fingerprint
 from navsim_wajepa.study.curves import (
     budget_step,
     converged,
@@ -38,6 +38,26 @@ def test_a_cell_is_done_only_once_its_record_is_written_after_its_arrays(tmp_pat
     assert (folder / ARRAYS).stat().st_mtime_ns <= (folder / RECORD).stat().st_mtime_ns
     with pytest.raises(StudyStateError, match="never recomputed"):
         store.start("wajepa/seed_0")
+
+
+def test_an_interrupted_cell_goes_on_from_its_resume_point_only_under_the_settings_it_ran_with(tmp_path):
+    store = CellStore(tmp_path / "runs", {"stage2_steps": 10})
+    folder = store.start("wajepa/seed_0")
+    assert store.resume_point("wajepa/seed_0") is None  # started, no resume point yet
+    (folder / RESUME).write_bytes(b"state")
+    (folder / "curve.txt").write_text("kept")
+    assert store.resume_point("wajepa/seed_0") == folder / RESUME
+    other = CellStore(tmp_path / "runs", {"stage2_steps": 20})
+    assert other.resume_point("wajepa/seed_0") is None  # another protocol's point is never gone on from
+    with pytest.raises(StudyStateError, match="no resume point of these settings"):
+        other.start("wajepa/seed_0", resume=True)
+    assert store.start("wajepa/seed_0", resume=True) == folder and (folder / "curve.txt").read_text() == "kept"
+    store.finish("wajepa/seed_0", {"groups": {}})
+    assert not (folder / RESUME).exists() and store.resume_point("wajepa/seed_0") is None
+    (tmp_path / "runs" / "old" / "seed_0").mkdir(parents=True)  # a marker written before resume points existed
+    (tmp_path / "runs" / "old" / "seed_0" / "cell.started").write_text('{"cell": "old/seed_0"}')
+    (tmp_path / "runs" / "old" / "seed_0" / RESUME).write_bytes(b"state")
+    assert store.resume_point("old/seed_0") is None
 
 
 def test_cells_of_other_settings_are_refused_with_the_differences_named(tmp_path):
@@ -182,8 +202,9 @@ def test_mlp_training_with_a_non_finite_loss_is_an_error_naming_the_step():
 
 
 def test_results_json_of_a_resumed_study_equals_an_uninterrupted_one_apart_from_timings(quick_world, tmp_path):
-    """A ``--quick`` study killed (SIGKILL) in the middle of a cell and resumed with ``--resume`` redoes that cell
-    alone and writes the same results.json as a study that ran through; its curve points are what a separate
+    """A ``--quick`` study killed (SIGKILL) in the middle of a WA-JEPA cell, after its first resume point, and
+    resumed with ``--resume`` goes on with that cell alone from that point and writes the same results.json as a
+    study that ran through (the RNG comes back with the training state); its curve points are what a separate
     evaluation of the checkpoint saved at that step gives."""
     import os
     import shutil
@@ -202,23 +223,26 @@ def test_results_json_of_a_resumed_study_equals_an_uninterrupted_one_apart_from_
 
     process = subprocess.Popen(cmd + args + ["--out", str(killed)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                start_new_session=True)
-    marker = killed / "runs" / "no_stage1" / "seed_0" / "cell.started"
+    point = killed / "runs" / "no_stage1" / "seed_0" / RESUME  # written at the end of the cell's first epoch
     deadline = time.time() + 300
-    while not marker.exists() and process.poll() is None and time.time() < deadline:
+    while not point.exists() and process.poll() is None and time.time() < deadline:
         time.sleep(0.05)
-    assert marker.exists(), "the study never reached the cell it was meant to be killed in"
-    time.sleep(1.0)  # inside the cell: training
+    assert point.exists(), "the study never reached the cell it was meant to be killed in"
     os.killpg(process.pid, signal.SIGKILL)
     process.wait()
     assert not (killed / "runs" / "no_stage1" / "seed_0" / RECORD).exists()
     done_before = {p: p.read_bytes() for p in (killed / "runs").rglob(RECORD)}
     assert len(done_before) == 2  # cv and the MLP were done
+    state = torch.load(point, weights_only=True)  # data, not code: tensors, lists and numbers
+    assert state["global_step"] > 0 and any("ResumePoint" in key for key in state["callbacks"])
 
     again = subprocess.run(cmd + args + ["--out", str(killed)], capture_output=True, text=True, timeout=600)
     assert again.returncode == 2 and "--resume" in again.stderr  # a used folder is not silently extended
     resumed = subprocess.run(cmd + args + ["--out", str(killed), "--resume"], capture_output=True, text=True, timeout=600)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
-    assert "redoing 1 interrupted cell(s): no_stage1/seed_0" in resumed.stdout
+    assert "going on with 1 interrupted cell(s) from their last resume point: no_stage1/seed_0" in resumed.stdout
+    record = json.loads((killed / "runs" / "no_stage1" / "seed_0" / RECORD).read_text())
+    assert 0 < record["resumed_from_step"] < 40 and not point.exists()  # a done cell keeps its final checkpoint alone
     for path, content in done_before.items():
         assert path.read_bytes() == content, f"{path} was recomputed"
 

@@ -152,8 +152,10 @@ class SceneFeatureDataset(Dataset):
 
 def train_agent(agent, train_set: Dataset, val_set: Optional[Dataset] = None, max_epochs: int = 1,
                 max_steps: int = -1, batch_size: int = 4, output_dir: Optional[Path] = None, seed: int = 0,
-                progress: bool = True, extra_callbacks: Sequence[pl.Callback] = ()) -> Tuple[AgentLightningModule, pl.Trainer]:
-    """``run_training.py``'s main on the CPU: seed, wrap, DataLoader, Trainer(callbacks from the agent), fit."""
+                progress: bool = True, extra_callbacks: Sequence[pl.Callback] = (),
+                resume_from: Optional[Path] = None) -> Tuple[AgentLightningModule, pl.Trainer]:
+    """``run_training.py``'s main on the CPU: seed, wrap, DataLoader, Trainer(callbacks from the agent), fit;
+    with ``resume_from``, the fit goes on from that Lightning checkpoint (``Trainer.fit(ckpt_path=...)``)."""
     pl.seed_everything(seed, workers=True)
     module = AgentLightningModule(agent)
     loader = torch.utils.data.DataLoader(train_set, batch_size=batch_size, shuffle=True, num_workers=0, drop_last=True)
@@ -166,5 +168,5 @@ def train_agent(agent, train_set: Dataset, val_set: Optional[Dataset] = None, ma
         callbacks=list(agent.get_training_callbacks()) + list(extra_callbacks), enable_progress_bar=progress,
         num_sanity_val_steps=0, log_every_n_steps=1, enable_model_summary=False,
     )
-    trainer.fit(module, loader, val_loader)
+    trainer.fit(module, loader, val_loader, ckpt_path=None if resume_from is None else str(resume_from))
     return module, trainer

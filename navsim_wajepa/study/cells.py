@@ -4,7 +4,8 @@ A cell is the unit a stopped study resumes at. It lives in ``runs/<name>/`` unde
 folder and is *done* when its record ``cell.json`` is there; the record is written last and
 atomically, after the cell's arrays (``cell.npz``: its predictions on the held-out scenes), so a
 killed study leaves either a whole cell or a cell without a record, which ``--resume`` redoes from
-the start. Nothing of a done cell is recomputed.
+the start, or, for a WA-JEPA cell that wrote a resume point (``resume.ckpt``, at the end of each
+epoch: ``resume.py``) with the same settings, goes on from there. Nothing of a done cell is recomputed.
 
 Every record carries the fingerprint of the study's settings (everything in ``StudySettings`` but the
 list of planners and training seeds, which only choose *which* cells run). Resuming with other settings
@@ -26,7 +27,7 @@ import numpy as np
 
 from ..fileio import atomic_path, atomic_write_text
 
-RECORD, ARRAYS, STARTED = "cell.json", "cell.npz", "cell.started"
+RECORD, ARRAYS, STARTED, RESUME = "cell.json", "cell.npz", "cell.started", "resume.ckpt"
 # settings that pick which cells run, not what a cell computes
 NOT_FINGERPRINTED = ("planners", "training_seeds")
 # settings added after studies were run, left out of the fingerprint at the value that reproduces what
@@ -105,16 +106,32 @@ class CellStore:
     def was_started(self, name: str) -> bool:
         return (self.folder(name) / STARTED).is_file() and not self.is_done(name)
 
-    def start(self, name: str) -> Path:
+    def resume_point(self, name: str) -> Optional[Path]:
+        """The resume point (``resume.py``) an interrupted attempt at cell ``name`` left, if that attempt ran
+        with this study's settings (its marker records their digest); else None."""
+        marker, point = self.folder(name) / STARTED, self.folder(name) / RESUME
+        if not (self.was_started(name) and point.is_file()):
+            return None
+        try:
+            started = json.loads(marker.read_text())
+        except (OSError, ValueError):
+            return None
+        return point if isinstance(started, dict) and started.get("fingerprint_digest") == self.digest else None
+
+    def start(self, name: str, resume: bool = False) -> Path:
         """A clean folder for a cell about to run (what an interrupted attempt left is the study's own and
-        is removed), with a marker saying it is running."""
+        is removed), with a marker saying it is running; with ``resume``, the folder of the interrupted
+        attempt whose ``resume_point`` the cell goes on from, kept as it is."""
         folder = self.folder(name)
         if self.is_done(name):
             raise StudyStateError(f"cell {name} is already done ({folder / RECORD}); it is never recomputed")
-        if folder.exists():
-            shutil.rmtree(folder)
-        folder.mkdir(parents=True)
-        atomic_write_text(folder / STARTED, json.dumps({"cell": name}) + "\n")
+        if resume and self.resume_point(name) is None:
+            raise StudyStateError(f"cell {name}: no resume point of these settings in {folder}")
+        if not resume:
+            if folder.exists():
+                shutil.rmtree(folder)
+            folder.mkdir(parents=True)
+        atomic_write_text(folder / STARTED, json.dumps({"cell": name, "fingerprint_digest": self.digest}) + "\n")
         return folder
 
     def finish(self, name: str, record: Mapping[str, Any], arrays: Optional[Mapping[str, np.ndarray]] = None) -> None:
@@ -128,6 +145,7 @@ class CellStore:
         full = {"cell": name, "fingerprint_digest": self.digest, "fingerprint": self.fingerprint, **record}
         atomic_write_text(folder / RECORD, json.dumps(full, indent=1, default=_json_default) + "\n")
         (folder / STARTED).unlink(missing_ok=True)
+        (folder / RESUME).unlink(missing_ok=True)  # the cell is done: its final checkpoint is all that is kept
 
     def read(self, name: str) -> Dict[str, Any]:
         return json.loads((self.folder(name) / RECORD).read_text())
@@ -163,4 +181,4 @@ def _json_default(value: Any):
     raise TypeError(f"not JSON-serialisable in a study cell record: {type(value).__name__}")
 
 
-__all__ = ["CellStore", "StudyStateError", "settings_fingerprint", "differences", "RECORD", "ARRAYS", "STARTED"]
+__all__ = ["CellStore", "StudyStateError", "settings_fingerprint", "differences", "RECORD", "ARRAYS", "STARTED", "RESUME"]

@@ -50,6 +50,12 @@ class _AtSteps(pl.Callback):
     def measure(self, trainer: pl.Trainer, pl_module: pl.LightningModule, step: int) -> Dict[str, Any]:
         raise NotImplementedError
 
+    def state_dict(self) -> Dict[str, Any]:  # the points so far travel with a resume point (``resume.py``)
+        return {"points": self.points}
+
+    def load_state_dict(self, state_dict: Dict[str, Any]) -> None:
+        self.points = list(state_dict["points"])
+
 
 class CurveRecorder(_AtSteps):
     """Evaluates the agent at the given optimiser steps of a Lightning fit (after the EMA update of that

@@ -45,11 +45,12 @@ from ..eval.baselines import constant_velocity_trajectory, train_ego_mlp
 from ..fileio import OutputPathError, atomic_write_text
 from ..train.pretrain import Stage1Module, compose_config, run_pretrain
 from ..world.situations import read_situations, situation_tags, vision_situations
-from .cells import CellStore, StudyStateError, settings_fingerprint
+from .cells import RESUME, CellStore, StudyStateError, settings_fingerprint
 from .curves import CurveRecorder, Stage1CurveRecorder, budget_step, curve_summary, stage1_curve_summary
 from .metrics import goal_checks, group_masks, group_values, over_training_seeds, per_scene_metrics
 from .probe import probe_features, probe_goal, probe_summary
 from .protocol import PLANNER_KEYS, SETTINGS_NOT_READ, Planner, StudySettings, planner
+from .resume import ResumePoint
 
 TRAIN_SPLIT, TEST_SPLIT = "study_train", "study_test"
 SAMPLING = TrajectorySampling(time_horizon=4, interval_length=0.5)
@@ -238,6 +239,12 @@ class LossRecorder(pl.Callback):
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
         self.losses.append(float(outputs["loss"]) if isinstance(outputs, dict) else float(outputs))
 
+    def state_dict(self) -> Dict[str, Any]:  # the losses so far travel with a resume point (``resume.py``)
+        return {"losses": self.losses}
+
+    def load_state_dict(self, state_dict: Dict[str, Any]) -> None:
+        self.losses = list(state_dict["losses"])
+
 
 @dataclass(frozen=True)
 class Cell:
@@ -354,10 +361,15 @@ class StudyRunner:
         cells = [c for c in study_cells(self.settings) if kinds is None or c.kind in kinds]
         todo = [c for c in cells if c.name not in done]
         interrupted = [c.name for c in todo if self.store.was_started(c.name)]
+        going_on = [name for name in interrupted if self._resume_point(name) is not None]
+        redone = [name for name in interrupted if name not in going_on]
         if done:
             print(f"resuming: {len(cells) - len(todo)} of {len(cells)} cells done", flush=True)
-        if interrupted:
-            print(f"redoing {len(interrupted)} interrupted cell(s): {', '.join(interrupted)}", flush=True)
+        if going_on:
+            print(f"going on with {len(going_on)} interrupted cell(s) from their last resume point: {', '.join(going_on)}",
+                  flush=True)
+        if redone:
+            print(f"redoing {len(redone)} interrupted cell(s): {', '.join(redone)}", flush=True)
         t = time.time()
         if self.jobs > 1 and len(todo) > 1:
             run_cells_in_workers(self, todo)
@@ -372,11 +384,18 @@ class StudyRunner:
         return self._results(summary, cells)
 
     # ------------------------------------------------------------------ one cell
+    def _resume_point(self, name: str) -> Optional[Path]:
+        """The resume point an interrupted attempt at cell ``name`` left (``resume.py``), used when resuming."""
+        return self.store.resume_point(name) if self.resume else None
+
     def run_cell(self, cell: Cell) -> None:
-        """Compute ``cell`` from scratch and record it (its Stage-1 cell must be done)."""
+        """Compute ``cell`` and record it (its Stage-1 cell must be done): from scratch, or, when resuming a
+        WA-JEPA cell that an interrupted attempt left a resume point of, from that point on."""
         started = time.time()
-        folder = self.store.start(cell.name)
+        resume_from = self._resume_point(cell.name) if cell.kind == "planner" else None
+        folder = self.store.start(cell.name, resume=resume_from is not None)
         arrays = None
+        trained: Dict[str, Any] = {}
         if cell.kind == "probe":
             record = {"kind": "probe", "source": cell.planner, "seed": cell.seed, "scores": self._probe(cell)}
         elif cell.kind == "stage1":
@@ -385,11 +404,16 @@ class StudyRunner:
                       "curve": result["curve"]}
         else:
             checkpoint = self._stage1_checkpoint(cell.stage1) if cell.stage1 else None
-            preds, curve, losses = self._train_and_predict(planner(cell.planner), cell.seed, checkpoint, folder)
+            preds, curve, losses = self._train_and_predict(planner(cell.planner), cell.seed, checkpoint, folder,
+                                                           resume_from, trained)
             record = {"kind": "planner", "planner": cell.planner, "training_seed": cell.seed,
                       "groups": self._groups_of(preds), "curve": curve, "losses": losses}
             arrays = {"predictions": preds}
-        self.store.finish(cell.name, {**record, "wall_s": round(time.time() - started, 1)}, arrays)
+        # wall_s: this attempt's, plus the training time that earlier attempts left in the resume point
+        wall = time.time() - started + trained.get("wall_before_s", 0.0)
+        if trained.get("resumed_from_step"):
+            record["resumed_from_step"] = trained["resumed_from_step"]
+        self.store.finish(cell.name, {**record, "wall_s": round(wall, 1)}, arrays)
 
     def _probe(self, cell: Cell) -> Dict[str, Optional[float]]:
         """The frozen-feature probe of one encoder (``probe.py``): a Stage-1 checkpoint, or random weights."""
@@ -431,8 +455,11 @@ class StudyRunner:
         scene = per_scene_metrics(preds, self.data.ground_truth, self.data.boxes, self.data.polygons)
         return group_values(scene, self.masks)
 
-    def _train_and_predict(self, p: Planner, seed: int, stage1_checkpoint: Optional[str], folder: Path):
-        """(predictions [S, N, 8, 3], curve points, training losses) of one planner at one training seed."""
+    def _train_and_predict(self, p: Planner, seed: int, stage1_checkpoint: Optional[str], folder: Path,
+                           resume_from: Optional[Path] = None, trained: Optional[Dict[str, Any]] = None):
+        """(predictions [S, N, 8, 3], curve points, training losses) of one planner at one training seed; a
+        WA-JEPA cell writes a resume point each epoch and goes on from ``resume_from`` when given (then
+        ``trained`` gets the step it went on from and the training time before it)."""
         s = self.settings
         if p.kind == "constant_velocity":
             return constant_velocity_trajectory(self.test_inputs["ego_state"]).numpy()[None].astype(np.float64), [], []
@@ -455,8 +482,12 @@ class StudyRunner:
         recorder = LossRecorder()
         curve_cb = CurveRecorder(s.curve, lambda a: self._groups_of(sample_test(a, self.data, s.curve_seeds, s.open_loop_noise)),
                                  checkpoint_dir=folder / "curve_checkpoints" if self.keep_curve_checkpoints else None)
+        point = ResumePoint(folder / RESUME)
         train_agent(agent, self.data.train_set, max_epochs=100_000, max_steps=s.stage2_steps, batch_size=s.batch_size,
-                    seed=seed, progress=False, output_dir=folder, extra_callbacks=[recorder, curve_cb])
+                    seed=seed, progress=False, output_dir=folder, extra_callbacks=[recorder, curve_cb, point],
+                    resume_from=resume_from)
+        if trained is not None and resume_from is not None:
+            trained.update(resumed_from_step=point.resumed_from_step, wall_before_s=point.wall_before_s)
         return sample_test(agent, self.data, s.sampling_seeds, s.open_loop_noise), curve_cb.points, recorder.losses
 
     def _collect(self, cell: Cell) -> None:
