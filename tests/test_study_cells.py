@@ -396,3 +396,41 @@ def test_the_curve_table_names_sampling_seeds_only_when_a_sampled_planner_has_a_
     results["curves"]["blind"] = curve
     header = curves_table(results)[0]
     assert "WA-JEPA's sampling seeds [0, 1, 2]" in header
+
+
+def test_a_stage1_cell_stopped_part_way_goes_on_from_its_resume_point_to_the_same_losses_and_curve(quick_world, tmp_path,
+                                                                                                    monkeypatch):
+    """A Stage-1 cell writes a resume point every eighth of its budget (its epochs are longer than its budget);
+    stopped after one and resumed, it reaches the losses and held-out curve of a cell that ran through."""
+    import dataclasses
+
+    import pytorch_lightning as pl
+
+    import navsim_wajepa.study.run as run
+    from navsim_wajepa.study.run import run_stage1, stage1_resume_every
+
+    settings = dataclasses.replace(StudySettings.quick(), stage1_steps=16, stage1_curve=(4, 16))
+    assert stage1_resume_every(2000) == 250 and stage1_resume_every(settings.stage1_steps) == 2  # at steps 2, 4, ..., 14
+    through = run_stage1(quick_world, tmp_path / "through", settings, {}, 0)
+
+    class Stop(Exception):
+        pass
+
+    class StopAt11(pl.Callback):
+        def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+            if trainer.global_step == 11:
+                raise Stop()  # as a kill would: after the resume point of step 10, before any later one
+
+    real = run.run_pretrain
+    monkeypatch.setattr(run, "run_pretrain", lambda cfg, extra_callbacks=(): real(cfg, [*extra_callbacks, StopAt11()]))
+    with pytest.raises(Stop):
+        run_stage1(quick_world, tmp_path / "stopped", settings, {}, 0)
+    monkeypatch.setattr(run, "run_pretrain", real)
+    point = tmp_path / "stopped" / RESUME
+    assert torch.load(point, weights_only=True)["global_step"] == 10
+    resumed = run_stage1(quick_world, tmp_path / "stopped", settings, {}, 0, resume_from=point)
+    assert resumed["resumed"]["resumed_from_step"] == 10
+    assert len(resumed["losses"]) == 16
+    np.testing.assert_allclose(resumed["losses"], through["losses"], rtol=0, atol=1e-6)
+    assert [p["step"] for p in resumed["curve"]] == [4, 16]
+    np.testing.assert_allclose([p["loss"] for p in resumed["curve"]], [p["loss"] for p in through["curve"]], atol=1e-6)

@@ -10,7 +10,11 @@ the Lightning checkpoint
 (weights, EMA, optimiser, scheduler, loops, and the state of every callback, so the curve points and
 training losses measured so far come with it) and the RNG states of torch, numpy and ``random``.
 
-The RNG states are what makes a resumed cell train *exactly* as one that ran through: the next epoch's
+A Stage-1 cell's epoch is longer than its budget (its clip windows overlap), so it writes a point every
+``every_n_steps`` steps instead; its sampler and every draw of its steps are placed by the step counter
+(``train/pretrain.py``), so it resumes exactly mid-epoch.
+
+The RNG states are what makes a resumed Stage-2 cell train *exactly* as one that ran through: the next epoch's
 shuffle is drawn from torch's global generator when the data loader starts it, and the flow times and
 noise of every step come from the same generator. ``load_state_dict`` sets them while Lightning
 restores the checkpoint, before the loader draws. ``tests/test_study_cells.py`` kills a study inside a
@@ -57,8 +61,11 @@ class ResumePoint(pl.Callback):
     with ``trainer.fit(..., ckpt_path=path)``. After a restore, ``resumed_from_step`` is the step it went
     on from and ``wall_before_s`` the training time of the earlier attempts up to that point."""
 
-    def __init__(self, path: Path):
-        self.path = Path(path)
+    def __init__(self, path: Path, every_n_steps: int = 0):
+        """``every_n_steps`` > 0: a point every that many optimiser steps instead, for a fit whose data
+        sampler places itself from the step counter (Stage 1's ``EpochShuffleSampler``), whose epochs can
+        be longer than its whole budget."""
+        self.path, self.every_n_steps = Path(path), int(every_n_steps)
         self.resumed_from_step = 0
         self.wall_before_s, self._started = 0.0, time.time()
 
@@ -66,8 +73,9 @@ class ResumePoint(pl.Callback):
                            batch_idx: int) -> None:
         # After the epoch's last batch, the one moment Lightning restores as "epoch done, next one not begun"
         # (a checkpoint written in on_train_epoch_end is restored as an unfinished epoch and runs an extra batch)
-        if batch_idx + 1 != trainer.num_training_batches or trainer.global_step >= trainer.max_steps > 0:
-            return  # mid-epoch, or the last step: the cell finishes now, and its final checkpoint is Lightning's own
+        due = (trainer.global_step % self.every_n_steps == 0) if self.every_n_steps else (batch_idx + 1 == trainer.num_training_batches)
+        if not due or trainer.global_step >= trainer.max_steps > 0:
+            return  # not yet, or the last step: the cell finishes now, and its final checkpoint is Lightning's own
         with atomic_path(self.path, suffix=".ckpt") as tmp:
             trainer.save_checkpoint(str(tmp), weights_only=False)
 

@@ -150,14 +150,28 @@ def agent_config(settings: StudySettings, p: Planner, stats: Dict[str, Any], sta
                                 "action_std": stats["action_std"], "stage1_checkpoint": stage1_checkpoint})
 
 
-def run_stage1(root: Path, out: Path, settings: StudySettings, overrides: Dict[str, Any], seed: int) -> Dict[str, Any]:
+def stage1_resume_every(stage1_steps: int) -> int:
+    """Optimiser steps between a Stage-1 cell's resume points: an eighth of its budget (250 at 2000 steps)."""
+    return max(1, int(stage1_steps) // 8)
+
+
+def run_stage1(root: Path, out: Path, settings: StudySettings, overrides: Dict[str, Any], seed: int,
+               resume_from: Optional[Path] = None) -> Dict[str, Any]:
     """Stage 1 of one variant and training seed on the training split (``wajepa pretrain``'s entry point),
-    with the held-out Stage-1 curve where ``settings.stage1_curve`` asks for one."""
+    with the held-out Stage-1 curve where ``settings.stage1_curve`` asks for one; it writes a resume point
+    (``resume.py``) every ``stage1_resume_every`` steps and goes on from ``resume_from`` when given. The
+    losses are every step's, those before the resume point included."""
     cfg = stage1_config(root, out, settings, overrides, seed)
-    if not settings.stage1_curve:
-        return {**run_pretrain(cfg), "curve": []}
-    recorder = Stage1CurveRecorder(settings.stage1_curve, heldout_clips(root, cfg, settings.stage1_curve_clips), seed)
-    return {**run_pretrain(cfg, extra_callbacks=[recorder]), "curve": recorder.points}
+    cfg.resume = None if resume_from is None else str(resume_from)
+    losses, point = LossRecorder(), ResumePoint(out / RESUME, every_n_steps=stage1_resume_every(settings.stage1_steps))
+    callbacks: List[Any] = [losses, point]
+    curve = None
+    if settings.stage1_curve:
+        curve = Stage1CurveRecorder(settings.stage1_curve, heldout_clips(root, cfg, settings.stage1_curve_clips), seed)
+        callbacks.insert(0, curve)
+    result = run_pretrain(cfg, extra_callbacks=callbacks)
+    resumed = {"resumed_from_step": point.resumed_from_step, "wall_before_s": point.wall_before_s} if resume_from else {}
+    return {**result, "losses": losses.losses, "curve": curve.points if curve is not None else [], "resumed": resumed}
 
 
 MLP_WEIGHTS = "mlp.pt"
@@ -390,18 +404,21 @@ class StudyRunner:
 
     def run_cell(self, cell: Cell) -> None:
         """Compute ``cell`` and record it (its Stage-1 cell must be done): from scratch, or, when resuming a
-        WA-JEPA cell that an interrupted attempt left a resume point of, from that point on."""
+        WA-JEPA or Stage-1 cell that an interrupted attempt left a resume point of, from that point on (MLP
+        and probe cells write none)."""
         started = time.time()
-        resume_from = self._resume_point(cell.name) if cell.kind == "planner" else None
+        resume_from = self._resume_point(cell.name)
         folder = self.store.start(cell.name, resume=resume_from is not None)
         arrays = None
         trained: Dict[str, Any] = {}
         if cell.kind == "probe":
             record = {"kind": "probe", "source": cell.planner, "seed": cell.seed, "scores": self._probe(cell)}
         elif cell.kind == "stage1":
-            result = run_stage1(self.root, folder, self.settings, planner(cell.planner).stage1 or {}, cell.seed)
+            result = run_stage1(self.root, folder, self.settings, planner(cell.planner).stage1 or {}, cell.seed,
+                                resume_from)
             record = {"kind": "stage1", "seed": cell.seed, "checkpoint": result["checkpoint"], "losses": result["losses"],
                       "curve": result["curve"]}
+            trained.update(result["resumed"])
         else:
             checkpoint = self._stage1_checkpoint(cell.stage1) if cell.stage1 else None
             preds, curve, losses = self._train_and_predict(planner(cell.planner), cell.seed, checkpoint, folder,
