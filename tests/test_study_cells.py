@@ -409,28 +409,29 @@ def test_a_stage1_cell_stopped_part_way_goes_on_from_its_resume_point_to_the_sam
     import navsim_wajepa.study.run as run
     from navsim_wajepa.study.run import run_stage1, stage1_resume_every
 
-    settings = dataclasses.replace(StudySettings.quick(), stage1_steps=16, stage1_curve=(4, 16))
-    assert stage1_resume_every(2000) == 250 and stage1_resume_every(settings.stage1_steps) == 2  # at steps 2, 4, ..., 14
+    settings = dataclasses.replace(StudySettings.quick(), stage1_steps=12, stage1_curve=(4, 12), stage1_curve_clips=16,
+                                   batch_size=4)
+    assert stage1_resume_every(2000) == 250 and stage1_resume_every(settings.stage1_steps) == 1
     through = run_stage1(quick_world, tmp_path / "through", settings, {}, 0)
 
     class Stop(Exception):
         pass
 
-    class StopAt11(pl.Callback):
+    class StopAt7(pl.Callback):
         def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
-            if trainer.global_step == 11:
-                raise Stop()  # as a kill would: after the resume point of step 10, before any later one
+            if trainer.global_step == 7:
+                raise Stop()  # as a kill would: after the resume point of step 6, before step 7's
 
     real = run.run_pretrain
-    monkeypatch.setattr(run, "run_pretrain", lambda cfg, extra_callbacks=(): real(cfg, [*extra_callbacks, StopAt11()]))
+    monkeypatch.setattr(run, "run_pretrain", lambda cfg, extra_callbacks=(): real(cfg, [StopAt7(), *extra_callbacks]))
     with pytest.raises(Stop):
         run_stage1(quick_world, tmp_path / "stopped", settings, {}, 0)
     monkeypatch.setattr(run, "run_pretrain", real)
     point = tmp_path / "stopped" / RESUME
-    assert torch.load(point, weights_only=True)["global_step"] == 10
+    assert torch.load(point, weights_only=True)["global_step"] == 6
     resumed = run_stage1(quick_world, tmp_path / "stopped", settings, {}, 0, resume_from=point)
-    assert resumed["resumed"]["resumed_from_step"] == 10
-    assert len(resumed["losses"]) == 16
+    assert resumed["resumed"]["resumed_from_step"] == 6
+    assert len(resumed["losses"]) == 12
     np.testing.assert_allclose(resumed["losses"], through["losses"], rtol=0, atol=1e-6)
-    assert [p["step"] for p in resumed["curve"]] == [4, 16]
+    assert [p["step"] for p in resumed["curve"]] == [4, 12]
     np.testing.assert_allclose([p["loss"] for p in resumed["curve"]], [p["loss"] for p in through["curve"]], atol=1e-6)
