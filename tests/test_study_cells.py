@@ -344,6 +344,23 @@ def test_the_pdms_sub_score_table_is_read_from_navsim_csv_columns_not_recomputed
     assert f"{per_run['all']['score']:.3f}" in table.splitlines()[2]
 
 
+def test_the_pdms_goal_is_wajepa_above_each_baseline_in_the_mean_with_the_intervals_reported_beside_it():
+    from navsim_wajepa.study.pdms import pdms_goals
+
+    def planner(mean, low, high):
+        return {"summary": {"all": {"mean": mean, "ci95_low": low, "ci95_high": high, "n": 3}}}
+
+    planners = {"wajepa": planner(0.82, 0.76, 0.88), "blind": planner(0.80, 0.77, 0.82),
+                "ego_mlp": planner(0.79, 0.78, 0.80), "cv": {"summary": {"all": {"mean": 0.58, "ci95_low": None,
+                                                                                  "ci95_high": None, "n": 1}}}}
+    checks = {c["goal"].split()[-1]: c for c in pdms_goals(planners)}
+    assert set(checks) == {"blind's", "ego_mlp's", "cv's"} and all(c["met"] for c in checks.values())
+    assert not checks["blind's"]["numbers"]["intervals_apart"] and checks["cv's"]["numbers"]["intervals_apart"]
+    planners["ego_mlp"] = planner(0.83, 0.82, 0.84)  # higher is better: an MLP above WA-JEPA fails the goal
+    assert [c["met"] for c in pdms_goals(planners)] == [True, False, True]
+    assert pdms_goals({"blind": planners["blind"]}) == []  # no WA-JEPA scored: no goal to judge
+
+
 def test_the_attentive_probe_reads_a_tag_that_is_in_the_features_and_stays_at_chance_when_none_is():
     """The probe's instrument check: a tag written into one token of the features is learned (balanced
     accuracy near 1 on held-out scenes); constant features (the blind encoder's case) give chance."""

@@ -29,10 +29,11 @@ def run_study(out_dir: Path, settings: StudySettings, progress: bool = True, pdm
     runner = StudyRunner(out_dir, settings, progress, resume=resume, jobs=jobs, keep_curve_checkpoints=keep_curve_checkpoints)
     results = runner.run(kinds=("stage1",) if stage1_only else None)
     if pdms:
-        from .pdms import score_planners
+        from .pdms import pdms_goals, score_planners
 
         t = time.time()
         results["pdms"] = score_planners(runner, seeds=pdms_seeds or settings.sampling_seeds)
+        results["goals"] = results["goals"] + pdms_goals(results["pdms"]["planners"])
         results["timings_s"]["pdms"] = round(time.time() - t, 1)
         results["timings_s"]["total"] = round(results["timings_s"]["total"] + results["timings_s"]["pdms"], 1)
     results["plots"] = report.write_plots(Path(out_dir), results, runner)

@@ -32,7 +32,7 @@ from ..scoring.plan import find_seed_csv
 from ..scoring.score_csv import SUB_METRIC_NAMES, V1_SUB_METRICS, V2_SUB_METRICS
 from ..scoring.submission import build_submission, write_submission
 from ..world.situations import vision_situations
-from .metrics import group_masks
+from .metrics import group_masks, intervals_separate
 from .protocol import planner
 from .report import interval_cell
 from .run import TEST_SPLIT
@@ -106,6 +106,24 @@ def score_planners(runner, seeds: Sequence[int]) -> Dict[str, Any]:
         results[key] = {"runs": runs, "summary": summary, "sub_scores": sub_score_summary([r["sub_scores"] for r in runs])}
     return {"split": split_config, "sampling_seeds": list(seeds), "planners": results, "table": pdms_table(results),
             "sub_score_table": sub_score_table(results)}
+
+
+def pdms_goals(planners: Dict[str, Any]) -> List[Dict[str, object]]:
+    """The issue's PDMS goal, one check per baseline: WA-JEPA's PDMS on all held-out scenes (the mean over
+    sampling seeds, then over training seeds) above that of blind, the ego-status MLP and constant velocity.
+    The verdict is the means' order, as the goal states it; whether the 95% intervals over training seeds
+    are apart is reported beside it. Higher is better."""
+    mine = ((planners.get("wajepa") or {}).get("summary") or {}).get("all")
+    checks: List[Dict[str, object]] = []
+    for other in ("blind", "ego_mlp", "cv"):
+        theirs = ((planners.get(other) or {}).get("summary") or {}).get("all")
+        if mine is None or theirs is None:
+            continue
+        checks.append({"goal": f"PDMS (NAVSIM, all held-out scenes): WA-JEPA above {other}'s",
+                       "met": bool(mine["mean"] > theirs["mean"]),
+                       "numbers": {"wajepa": mine["mean"], other: theirs["mean"],
+                                   "intervals_apart": intervals_separate(theirs, mine)}})
+    return checks
 
 
 def metric_cache_complete(path: Path) -> bool:

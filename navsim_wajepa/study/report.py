@@ -79,7 +79,7 @@ def results_table(results: Mapping[str, Any]) -> str:
             lines += ["", "PDMS and NAVSIM's sub-scores, all held-out scenes (read from NAVSIM's CSV columns):", "",
                       results["pdms"]["sub_score_table"]]
     if results["goals"]:
-        lines += ["", "Goals (lower ADE and collision rate are better):", ""]
+        lines += ["", "Goals (lower ADE and collision rate, higher PDMS are better):", ""]
     for check in results["goals"]:
         verdict = "met" if check["met"] else ("not met" if check["met"] is not None else "n/a (one training seed, no interval)")
         numbers = ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in check["numbers"].items())
