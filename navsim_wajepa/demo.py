@@ -38,7 +38,8 @@ from .fileio import atomic_write_text, check_output_dir
 from .model.temporal import target_referenced_pca, temporal_metrics
 from .study import report as study_report
 from .study.protocol import StudySettings
-from .study.run import TEST_SPLIT, StudyRunner, run_stage1, stage1_name
+from .study.run import StudyRunner
+from .study.stage1 import TEST_SPLIT, run_stage1, stage1_name
 from .train.pretrain import Stage1Module
 
 DEMO_PLANNERS = ("cv", "ego_mlp", "wajepa", "blind")

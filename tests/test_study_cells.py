@@ -159,7 +159,7 @@ def test_the_budget_is_the_first_curve_step_at_which_every_training_seed_has_con
 
 
 def test_the_stage1_curve_is_the_heldout_loss_of_that_steps_weights_and_leaves_training_unchanged(quick_world, tmp_path):
-    from navsim_wajepa.study.run import heldout_clips, run_stage1, stage1_config
+    from navsim_wajepa.study.stage1 import heldout_clips, run_stage1, stage1_config
     from navsim_wajepa.train.pretrain import Stage1Module
 
     plain = StudySettings.quick().with_overrides(stage1_steps=8, stage1_curve_clips=12)
@@ -423,8 +423,8 @@ def test_a_stage1_cell_stopped_part_way_goes_on_from_its_resume_point_to_the_sam
 
     import pytorch_lightning as pl
 
-    import navsim_wajepa.study.run as run
-    from navsim_wajepa.study.run import run_stage1, stage1_resume_every
+    import navsim_wajepa.study.stage1 as stage1
+    from navsim_wajepa.study.stage1 import run_stage1, stage1_resume_every
 
     settings = dataclasses.replace(StudySettings.quick(), stage1_steps=12, stage1_curve=(4, 12), stage1_curve_clips=16,
                                    batch_size=4)
@@ -439,11 +439,11 @@ def test_a_stage1_cell_stopped_part_way_goes_on_from_its_resume_point_to_the_sam
             if trainer.global_step == 7:
                 raise Stop()  # as a kill would: after the resume point of step 6, before step 7's
 
-    real = run.run_pretrain
-    monkeypatch.setattr(run, "run_pretrain", lambda cfg, extra_callbacks=(): real(cfg, [StopAt7(), *extra_callbacks]))
+    real = stage1.run_pretrain
+    monkeypatch.setattr(stage1, "run_pretrain", lambda cfg, extra_callbacks=(): real(cfg, [StopAt7(), *extra_callbacks]))
     with pytest.raises(Stop):
         run_stage1(quick_world, tmp_path / "stopped", settings, {}, 0)
-    monkeypatch.setattr(run, "run_pretrain", real)
+    monkeypatch.setattr(stage1, "run_pretrain", real)
     point = tmp_path / "stopped" / RESUME
     assert torch.load(point, weights_only=True)["global_step"] == 6
     resumed = run_stage1(quick_world, tmp_path / "stopped", settings, {}, 0, resume_from=point)

@@ -57,6 +57,22 @@ class _AtSteps(pl.Callback):
         self.points = list(state_dict["points"])
 
 
+class LossRecorder(pl.Callback):
+    """The training loss of every optimiser step of a Lightning fit."""
+
+    def __init__(self):
+        self.losses: List[float] = []
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+        self.losses.append(float(outputs["loss"]) if isinstance(outputs, dict) else float(outputs))
+
+    def state_dict(self) -> Dict[str, Any]:  # the losses so far travel with a resume point (``resume.py``)
+        return {"losses": self.losses}
+
+    def load_state_dict(self, state_dict: Dict[str, Any]) -> None:
+        self.losses = list(state_dict["losses"])
+
+
 class CurveRecorder(_AtSteps):
     """Evaluates the agent at the given optimiser steps of a Lightning fit (after the EMA update of that
     step) and, with ``checkpoint_dir``, saves the checkpoint of each of those steps."""

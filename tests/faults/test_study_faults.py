@@ -73,7 +73,7 @@ def test_bad_study_options_exit_2_naming_the_option_and_touch_nothing(tmp_path, 
 
 def test_set_changes_the_shared_toy_configuration_and_stage1_builds_the_same_encoder(tmp_path):
     from navsim_wajepa.study.main import apply_setting
-    from navsim_wajepa.study.run import stage1_config
+    from navsim_wajepa.study.stage1 import stage1_config
 
     settings = apply_setting(StudySettings.quick(), "agent.encoder_overrides.patch_size=8")
     settings = apply_setting(settings, "stage1_optim.lr_encoder=3e-3")
