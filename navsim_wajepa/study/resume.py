@@ -57,9 +57,11 @@ def set_rng_state(state: Dict[str, Any]) -> None:
 
 
 class ResumePoint(pl.Callback):
-    """Writes ``path`` (the whole training state and the RNG) at the end of every training epoch; restored
-    with ``trainer.fit(..., ckpt_path=path)``. After a restore, ``resumed_from_step`` is the step it went
-    on from and ``wall_before_s`` the training time of the earlier attempts up to that point."""
+    """Writes ``path`` (the whole training state and the RNG) after the last batch of every training epoch
+    but the final one; restored with ``trainer.fit(..., ckpt_path=path)``. After a restore,
+    ``resumed_from_step`` is the step it went on from and ``wall_before_s`` the training time of the earlier
+    attempts up to that point. For one-process fits (the study's cells): every process would rename its own
+    temporary file onto ``path``."""
 
     def __init__(self, path: Path, every_n_steps: int = 0):
         """``every_n_steps`` > 0: a point every that many optimiser steps instead, for a fit whose data
