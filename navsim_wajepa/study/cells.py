@@ -4,8 +4,8 @@ A cell is the unit a stopped study resumes at. It lives in ``runs/<name>/`` unde
 folder and is *done* when its record ``cell.json`` is there; the record is written last and
 atomically, after the cell's arrays (``cell.npz``: its predictions on the held-out scenes), so a
 killed study leaves either a whole cell or a cell without a record, which ``--resume`` redoes from
-the start, or, for a WA-JEPA cell that wrote a resume point (``resume.ckpt``, at the end of each
-epoch: ``resume.py``) with the same settings, goes on from there. Nothing of a done cell is recomputed.
+the start, or, for a WA-JEPA or Stage-1 cell that wrote a resume point (``resume.ckpt``: ``resume.py``)
+with the same settings, goes on from there. Nothing of a done cell is recomputed.
 
 Every record carries the fingerprint of the study's settings (everything in ``StudySettings`` but the
 list of planners and training seeds, which only choose *which* cells run). Resuming with other settings
