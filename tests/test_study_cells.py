@@ -97,6 +97,31 @@ def test_a_done_cell_is_kept_when_only_settings_it_never_reads_differ(tmp_path):
     assert settings_not_read("no_such_planner/seed_0") == ()  # an unknown cell reads everything
 
 
+def test_records_and_resume_points_of_the_older_agent_settings_form_are_these_settings(tmp_path):
+    """Older records' agent settings carried the preset's image size and cosine horizon, which the study never read
+    (it sets both itself); a record or resume point of that form is kept, one with other values in them is not."""
+    from navsim_wajepa.study.cells import DROPPED_AGENT_KEYS, fingerprint_digest, legacy_form
+    from navsim_wajepa.study.protocol import STUDY_SETS_ITSELF
+
+    now = settings_fingerprint(StudySettings.quick().to_dict())
+    assert not set(now["agent"]) & set(STUDY_SETS_ITSELF) and set(DROPPED_AGENT_KEYS) == set(STUDY_SETS_ITSELF)
+    older = legacy_form(now)
+    assert older["agent"]["image_size"] == [64, 128] and fingerprint_digest(older) != fingerprint_digest(now)
+    CellStore(tmp_path / "runs", older).start("cv/seed_0")
+    CellStore(tmp_path / "runs", older).finish("cv/seed_0", {"groups": {}})
+    folder = CellStore(tmp_path / "runs", older).start("wajepa/seed_0")
+    (folder / RESUME).write_bytes(b"state")
+    store = CellStore(tmp_path / "runs", now)
+    store.check_compatible()
+    assert store.resume_point("wajepa/seed_0") == folder / RESUME
+    # a record of that form with another value in a dropped key is another protocol, named as such
+    changed = {**older, "agent": {**older["agent"], "total_steps": 999}}
+    CellStore(tmp_path / "runs", changed).start("cv/seed_1")
+    CellStore(tmp_path / "runs", changed).finish("cv/seed_1", {"groups": {}})
+    with pytest.raises(StudyStateError, match="cv/seed_1.*agent"):
+        store.check_compatible()
+
+
 def test_a_recorded_checkpoint_is_found_in_a_moved_study_folder(tmp_path):
     store = CellStore(tmp_path / "moved" / "runs", {})
     here = store.folder("stage1_paper/seed_0") / "checkpoints" / "last.ckpt"

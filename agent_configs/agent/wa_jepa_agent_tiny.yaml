@@ -1,4 +1,8 @@
-# CPU-sized WA-JEPA for smoke runs on the synthetic world (tiny ViT, tiny predictor, 64x128 images).
+# CPU-sized WA-JEPA: the toy configuration of `wajepa study` (docs/study.md), for a first run on a synthetic
+# world (`wajepa make-world --scenarios vision`): tiny ViT, tiny predictor, 32x64 images (2x4 tokens per camera
+# frame), learning rates for training from scratch on a CPU (the paper's are for fine-tuning Meta's weights), and a
+# cosine over the study's Stage-2 budget: 12000 optimiser steps of batch 16 (`dataloader.params.batch_size=16`),
+# 36 passes over 5300 scenes. On another world, set total_steps to its epochs x batches per epoch.
 defaults:
   - wa_jepa_agent
   - _self_
@@ -6,15 +10,15 @@ defaults:
 config:
   encoder_arch: vit_tiny
   activation_checkpointing: false
-  image_size: [64, 128]
+  image_size: [32, 64]
   predictor_width: 64
   predictor_depth: 2
   predictor_heads: 4
-  lr_encoder: 1.0e-4
-  lr_scene_projector: 3.0e-4
-  lr_predictor: 3.0e-4
-  warmup_steps: 20
-  total_steps: 2000
+  lr_encoder: 1.0e-3
+  lr_scene_projector: 3.0e-3
+  lr_predictor: 3.0e-3
+  warmup_steps: 50
+  total_steps: 12000
   ema_momentum_start: 0.99
   ema_momentum_end: 0.99
   autocast_dtype: null

@@ -143,6 +143,7 @@ def agent_preset_overrides(name: str) -> Dict[str, Any]:
 
 
 def tiny_agent_config(**overrides: Any) -> WAJEPAAgentConfig:
-    """The CPU-sized preset ``wa_jepa_agent_tiny`` (tiny ViT, tiny predictor, 64x128 images), with
-    ``overrides`` on top: what the tests, the demo, ``wajepa profile --tiny`` and the study build on."""
+    """The CPU-sized preset ``wa_jepa_agent_tiny`` (tiny ViT, tiny predictor, 32x64 images: the study's toy
+    configuration), with ``overrides`` on top: what the tests, the demo, ``wajepa profile --tiny`` and the study
+    build on."""
     return WAJEPAAgentConfig(**{**agent_preset_overrides("wa_jepa_agent_tiny"), **overrides})

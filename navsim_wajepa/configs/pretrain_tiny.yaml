@@ -1,4 +1,5 @@
-# CPU-sized Stage 1 for the synthetic world (`wajepa make-world`): tiny ViT, 64x128 images.
+# CPU-sized Stage 1 for the synthetic world (`wajepa make-world`): the Stage 1 of `wajepa study` (docs/study.md):
+# tiny ViT, 32x64 images, batch 16, learning rates for training from scratch, 2000 steps.
 defaults:
   - pretrain
   - _self_
@@ -6,9 +7,9 @@ defaults:
 output_dir: ./runs/pretrain_tiny
 data:
   split: mini
-  image_size: [64, 128]
+  image_size: [32, 64]
   val_fraction: 0.25
-  batch_size: 4
+  batch_size: 16
   num_workers: 0
 model:
   encoder_arch: vit_tiny
@@ -19,14 +20,14 @@ model:
   ema_momentum_start: 0.99
   ema_momentum_end: 0.99
 optim:
-  lr_encoder: 1.0e-4
-  lr_scene_projector: 3.0e-4
-  lr_predictor: 3.0e-4
+  lr_encoder: 1.0e-3
+  lr_scene_projector: 3.0e-3
+  lr_predictor: 3.0e-3
   warmup_steps: 20
-  total_steps: 300
+  total_steps: 2000
 trainer:
   accelerator: cpu
   devices: 1
   precision: 32-true
-  max_steps: 300
+  max_steps: 2000
   log_every_n_steps: 10

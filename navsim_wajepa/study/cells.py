@@ -33,6 +33,10 @@ NOT_FINGERPRINTED = ("planners", "training_seeds")
 # settings added after studies were run, left out of the fingerprint at the value that reproduces what
 # those studies computed, so that their folders still resume
 ADDED_LATER = {"open_loop_noise": "shared"}
+# keys that the agent settings of older records carry although no cell read them (the study sets the image size and
+# the cosine horizon itself, from ``image_size`` and ``stage2_steps``), with the values they carried: a record or
+# resume point of that form is one of these settings, so that those folders still resume
+DROPPED_AGENT_KEYS = {"image_size": [64, 128], "total_steps": 2000}
 
 
 class StudyStateError(RuntimeError):
@@ -43,6 +47,19 @@ def settings_fingerprint(settings: Mapping[str, Any]) -> Dict[str, Any]:
     """The settings a cell's result depends on, as a plain JSON-able dict."""
     plain = json.loads(json.dumps(dict(settings), default=list))
     return {k: v for k, v in plain.items() if k not in NOT_FINGERPRINTED and not (k in ADDED_LATER and v == ADDED_LATER[k])}
+
+
+def legacy_form(fingerprint: Mapping[str, Any]) -> Dict[str, Any]:
+    """``fingerprint`` as older records wrote it: its agent settings with ``DROPPED_AGENT_KEYS`` put back."""
+    agent = fingerprint.get("agent")
+    if not isinstance(agent, dict) or set(agent) & set(DROPPED_AGENT_KEYS):
+        return dict(fingerprint)
+    return {**fingerprint, "agent": {**agent, **DROPPED_AGENT_KEYS}}
+
+
+def _has_dropped_keys(fingerprint: Mapping[str, Any]) -> bool:
+    agent = fingerprint.get("agent")
+    return isinstance(agent, dict) and bool(set(agent) & set(DROPPED_AGENT_KEYS))
 
 
 def fingerprint_digest(fingerprint: Mapping[str, Any]) -> str:
@@ -70,6 +87,8 @@ class CellStore:
         self.runs = Path(runs_dir)
         self.fingerprint = dict(fingerprint)
         self.digest = fingerprint_digest(self.fingerprint)
+        # the digests a record or resume point of these settings may carry: this one, and the older records' form
+        self.digests = {self.digest, fingerprint_digest(legacy_form(self.fingerprint))}
         self.not_read = not_read or (lambda name: ())
 
     def folder(self, name: str) -> Path:
@@ -91,11 +110,12 @@ class CellStore:
                 raise StudyStateError(f"{path}: 'fingerprint_digest' is {saved.get('fingerprint_digest')!r} but its "
                                       f"'fingerprint' hashes to {fingerprint_digest(recorded)!r}; the record contradicts "
                                       "itself (edited?), so neither says which settings computed it")
-            if saved.get("fingerprint_digest") == self.digest:
+            if saved.get("fingerprint_digest") in self.digests:
                 continue
-            diff = differences(_read_by(recorded if isinstance(recorded, dict) else {}, self.not_read(name)),
-                               _read_by(self.fingerprint, self.not_read(name)))
-            if diff or not isinstance(recorded, dict):
+            recorded = recorded if isinstance(recorded, dict) else {}
+            wanted = legacy_form(self.fingerprint) if _has_dropped_keys(recorded) else self.fingerprint
+            diff = differences(_read_by(recorded, self.not_read(name)), _read_by(wanted, self.not_read(name)))
+            if diff or not recorded:
                 raise StudyStateError(
                     f"{self.folder(name) / RECORD} was computed with other study settings ({'; '.join(diff) or 'unknown'}): "
                     "resume with the settings it was run with, or use another --out")
@@ -116,7 +136,7 @@ class CellStore:
             started = json.loads(marker.read_text())
         except (OSError, ValueError):
             return None
-        return point if isinstance(started, dict) and started.get("fingerprint_digest") == self.digest else None
+        return point if isinstance(started, dict) and started.get("fingerprint_digest") in self.digests else None
 
     def start(self, name: str, resume: bool = False) -> Path:
         """A clean folder for a cell about to run (what an interrupted attempt left is the study's own and

@@ -67,6 +67,9 @@ def planner(key: str) -> Planner:
 
 
 OPEN_LOOP_NOISE = ("shared", "per_scene")
+# the tiny preset's keys the study sets from its own settings (``image_size``, ``stage2_steps``), so they are not
+# part of its agent settings (older records carry them: ``cells.DROPPED_AGENT_KEYS``)
+STUDY_SETS_ITSELF = ("image_size", "total_steps")
 
 # The settings a kind of cell never reads. A done cell is kept by ``--resume``, or taken over from another
 # study folder of the same world, when every *other* setting agrees: a blind cell does not depend on the
@@ -124,10 +127,11 @@ class StudySettings:
     planners: Tuple[str, ...] = PLANNER_KEYS
     # the CPU-sized WA-JEPA every variant shares: the tiny preset (a 2-block ViT of width 64, a 2-block
     # predictor of width 64) with learning rates for training from scratch on a CPU, not the paper's
-    # fine-tuning ones; the image size and the step budget are the settings' own (image_size, stage2_steps)
+    # fine-tuning ones (the preset now has the same: it follows the study, and the study states its own); the
+    # image size and the step budget are the settings' own (image_size, stage2_steps), not the preset's
     agent: Dict[str, Any] = field(default_factory=lambda: dict(
-        agent_preset_overrides("wa_jepa_agent_tiny"), lr_encoder=1e-3, lr_scene_projector=3e-3, lr_predictor=3e-3,
-        warmup_steps=50))
+        {k: v for k, v in agent_preset_overrides("wa_jepa_agent_tiny").items() if k not in STUDY_SETS_ITSELF},
+        lr_encoder=1e-3, lr_scene_projector=3e-3, lr_predictor=3e-3, warmup_steps=50))
     stage1_optim: Dict[str, Any] = field(default_factory=lambda: dict(
         lr_encoder=1e-3, lr_scene_projector=3e-3, lr_predictor=3e-3, warmup_steps=20))
 
