@@ -518,7 +518,7 @@ def test_real_tiny_agent_batched_seeds_match_seed_by_seed_through_the_sampling_p
         def compute_features(self, agent_input: float) -> Dict[str, torch.Tensor]:
             generator = torch.Generator().manual_seed(int(agent_input))
             return {
-                "cameras": torch.randint(0, 255, (4, 4, 3, 64, 128), dtype=torch.uint8, generator=generator),
+                "cameras": torch.randint(0, 255, (4, 4, 3, *config.image_size), dtype=torch.uint8, generator=generator),
                 "ego_state": torch.randn(8, generator=generator),
                 "history_actions": torch.randn(4, 3, generator=generator),
             }
