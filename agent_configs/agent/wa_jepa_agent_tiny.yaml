@@ -2,7 +2,7 @@
 # world (`wajepa make-world --scenarios vision`): tiny ViT, tiny predictor, 32x64 images (2x4 tokens per camera
 # frame), learning rates for training from scratch on a CPU (the paper's are for fine-tuning Meta's weights), and a
 # cosine over the study's Stage-2 budget: 12000 optimiser steps of batch 16 (`dataloader.params.batch_size=16`),
-# 36 passes over 5300 scenes. On another world, set total_steps to its epochs x batches per epoch.
+# 36 passes over the study world's 5292 training scenes. On another world, set total_steps to epochs x batches per epoch.
 defaults:
   - wa_jepa_agent
   - _self_
