@@ -243,6 +243,32 @@ def test_an_interrupted_metric_caching_run_is_cached_again_not_scored(tmp_path, 
     with pytest.raises(RuntimeError, match="metadata"):
         pdms.score_planners(runner, seeds=[0])
 
+
+def test_a_metric_cache_whose_listed_files_cannot_be_opened_from_here_is_named_before_navsim_scores_it(tmp_path, monkeypatch):
+    """NAVSIM opens each scene's metric file by the path its metadata CSV lists; one written relative to another
+    folder would fail every scene (and NAVSIM then with a KeyError), so the study names the cache and the file."""
+    from types import SimpleNamespace
+
+    from navsim_wajepa.study import pdms
+
+    root, out = tmp_path / "world", tmp_path / "study"
+    (root / "maps").mkdir(parents=True)
+    cache = out / "pdms" / "metric_cache"
+    (cache / "metadata").mkdir(parents=True)
+    (cache / "log_0001" / "a").mkdir(parents=True)
+    (cache / "log_0001" / "a" / "metric_cache.pkl").write_bytes(b"scene")
+    listed = ["study/pdms/metric_cache/log_0001/a/metric_cache.pkl"]  # relative to tmp_path, where it was written
+    (cache / "metadata" / "metric_cache_metadata_node_0.csv").write_text("file_name\n" + "\n".join(listed) + "\n")
+    monkeypatch.setattr(pdms, "run_navsim_main", lambda *a, **k: pytest.fail("NAVSIM must not run"))
+    monkeypatch.setattr(pdms, "_environment", lambda root: None)
+    runner = SimpleNamespace(root=root, out=out, predictions={}, data=SimpleNamespace(test_tokens=[], test_tags=[]))
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    with pytest.raises(FileNotFoundError, match=r"1 of the 1 scene files.*log_0001/a/metric_cache.pkl.*delete"):
+        pdms.score_planners(runner, seeds=[0])
+    monkeypatch.chdir(tmp_path)  # from the folder it was written from, the cache is whole
+    pdms.score_planners(runner, seeds=[0])
+
 def _edit_record(out, edit):
     path = out / "runs" / "cv" / "seed_0" / "cell.json"
     record = json.loads(path.read_text())
