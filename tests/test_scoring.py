@@ -388,10 +388,29 @@ def test_a_metric_cache_of_another_split_is_named_as_such(tmp_path):
     (cache / "metadata").mkdir(parents=True)
     (cache / "metadata" / "cache.csv").write_text("file_name\n" + "".join(
         f"{cache}/log_x/unknown/{t}/metric_cache.pkl\n" for t in _tokens(3)))
+    for t in _tokens(3):
+        (cache / "log_x" / "unknown" / t).mkdir(parents=True)
+        (cache / "log_x" / "unknown" / t / "metric_cache.pkl").write_bytes(b"scene")
     assert metric_cache_tokens(str(cache)) == set(_tokens(3))
     with pytest.raises(ScoringError, match="none of them among split navtest's 2: it was built for another split"):
         check_metric_cache(str(cache), "navtest", ["ffffffffffffffff", "eeeeeeeeeeeeeeee"])
     check_metric_cache(str(cache), "navtest", _tokens(2))  # overlapping: fine
+
+
+def test_a_metric_cache_listing_files_relative_to_another_folder_is_named_before_navsim_scores(tmp_path, monkeypatch):
+    """NAVSIM opens each scene's metric file by the path its metadata CSV lists: a cache built with a relative path
+    from another folder would fail every scene, so ``wajepa score`` names the cache and the first file instead."""
+    (tmp_path / "exp" / "cache" / "metadata").mkdir(parents=True)
+    scene = tmp_path / "exp" / "cache" / "log_x" / "unknown" / _tokens(1)[0]
+    scene.mkdir(parents=True)
+    (scene / "metric_cache.pkl").write_bytes(b"scene")
+    (tmp_path / "exp" / "cache" / "metadata" / "cache.csv").write_text(
+        f"file_name\ncache/log_x/unknown/{_tokens(1)[0]}/metric_cache.pkl\n")  # built from exp/ with a relative path
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(ScoringError, match=r"1 of the 1 scene files .* cannot be opened from .*the first: 'cache/log_x"):
+        check_metric_cache(str(tmp_path / "exp" / "cache"))
+    monkeypatch.chdir(tmp_path / "exp")  # from the folder it was built from it opens
+    check_metric_cache(str(tmp_path / "exp" / "cache"))
 
 
 def test_seed_ranges_written_high_to_low_are_named_empty():

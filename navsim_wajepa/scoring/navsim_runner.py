@@ -285,6 +285,28 @@ def metric_cache_tokens(path: str) -> set:
     return tokens
 
 
+def check_metric_cache_files(path: str) -> None:
+    """Every scene file that the metadata CSV of the metric cache at ``path`` lists opens from this folder, where
+    NAVSIM opens it. NAVSIM lists each file by the path its caching run was given, so a cache built with a relative
+    ``metric_cache_path`` lists its files relative to the folder it was built from, and NAVSIM scoring from anywhere
+    else fails every scene (and then stops with ``KeyError: 'frame_type'``)."""
+    import csv
+
+    missing, listed = [], 0
+    for table in sorted((Path(path) / "metadata").glob("*.csv")):
+        with open(table, newline="") as handle:
+            for row in csv.DictReader(handle):
+                listed += 1
+                if not Path((row.get("file_name") or "").strip()).is_file():
+                    missing.append(row.get("file_name"))
+    if missing:
+        raise ScoringError(
+            f"metric cache {path}: {len(missing)} of the {listed} scene files its metadata CSV lists cannot be opened from "
+            f"{Path.cwd()} (the first: {missing[0]!r}). A cache built with a relative metric_cache_path lists its files "
+            "relative to the folder it was built from: run from that folder, or delete the cache and build it again "
+            "with an absolute path")
+
+
 def check_metric_cache(path: str, split: Optional[str] = None, split_tokens: Optional[Sequence[str]] = None) -> None:
     metadata = Path(path) / "metadata"
     if not metadata.is_dir() or not any(metadata.glob("*.csv")):
@@ -293,6 +315,7 @@ def check_metric_cache(path: str, split: Optional[str] = None, split_tokens: Opt
             "`python $NAVSIM_DEVKIT_ROOT/navsim/planning/script/run_metric_caching.py train_test_split=<split> "
             f"metric_cache_path={path}` (same split as scoring)"
         )
+    check_metric_cache_files(path)
     if split_tokens:
         cached = metric_cache_tokens(path)
         if cached and not cached & set(split_tokens):

@@ -27,7 +27,12 @@ import pandas as pd
 
 from ..devkit import Trajectory, TrajectorySampling
 from ..eval.stats import seed_statistics
-from ..scoring.navsim_runner import NAVSIM_MAIN_MODULES, run_navsim_main, scoring_overrides
+from ..scoring.navsim_runner import (
+    NAVSIM_MAIN_MODULES,
+    check_metric_cache_files,
+    run_navsim_main,
+    scoring_overrides,
+)
 from ..scoring.plan import find_seed_csv
 from ..scoring.score_csv import SUB_METRIC_NAMES, V1_SUB_METRICS, V2_SUB_METRICS
 from ..scoring.submission import build_submission, write_submission
@@ -78,7 +83,7 @@ def score_planners(runner, seeds: Sequence[int]) -> Dict[str, Any]:
         if not metric_cache_complete(metric_cache):
             raise RuntimeError(f"NAVSIM's metric caching wrote no {metric_cache}/metadata/*_metadata_node_*.csv; "
                                f"see {out / 'metric_caching.log'}")
-    check_metric_cache_files(metric_cache)
+    check_metric_cache_files(str(metric_cache))
     sampling = TrajectorySampling(time_horizon=4, interval_length=0.5)
     tokens = runner.data.test_tokens
     masks = group_masks(runner.data.test_tags)
@@ -134,26 +139,6 @@ def metric_cache_complete(path: Path) -> bool:
     (nuPlan's ``save_cache_metadata``) after every scene is cached, and NAVSIM's ``MetricCacheLoader`` reads the
     cache through that file. A folder without it is a caching run that was stopped part-way."""
     return any((Path(path) / "metadata").glob("*_metadata_node_*.csv"))
-
-
-def check_metric_cache_files(path: Path) -> None:
-    """Every scene file NAVSIM's metadata CSV lists for the cache at ``path`` can be opened from this folder, where
-    NAVSIM will open it. A cache written with a relative path (by a study run from another folder before its cache
-    path was absolute) lists its files relative to that folder, and NAVSIM would fail every scene of it."""
-    import csv
-
-    missing, listed = [], 0
-    for table in sorted((Path(path) / "metadata").glob("*_metadata_node_*.csv")):
-        with open(table, newline="") as handle:
-            for row in csv.DictReader(handle):
-                listed += 1
-                if not Path(row.get("file_name") or "").is_file():
-                    missing.append(row.get("file_name"))
-    if missing:
-        raise FileNotFoundError(
-            f"metric cache {path}: {len(missing)} of the {listed} scene files its metadata CSV lists cannot be opened from "
-            f"{Path.cwd()} (the first: {missing[0]!r}); a cache written with a relative path lists its files relative to the "
-            f"folder it was written from: run from that folder, or delete {path} to cache again")
 
 
 def per_token_rows(csv: Path) -> pd.DataFrame:

@@ -264,7 +264,9 @@ def test_a_metric_cache_whose_listed_files_cannot_be_opened_from_here_is_named_b
     runner = SimpleNamespace(root=root, out=out, predictions={}, data=SimpleNamespace(test_tokens=[], test_tags=[]))
     (tmp_path / "elsewhere").mkdir()
     monkeypatch.chdir(tmp_path / "elsewhere")
-    with pytest.raises(FileNotFoundError, match=r"1 of the 1 scene files.*log_0001/a/metric_cache.pkl.*delete"):
+    from navsim_wajepa.scoring.errors import ScoringError
+
+    with pytest.raises(ScoringError, match=r"1 of the 1 scene files.*log_0001/a/metric_cache.pkl.*delete the cache"):
         pdms.score_planners(runner, seeds=[0])
     monkeypatch.chdir(tmp_path)  # from the folder it was written from, the cache is whole
     pdms.score_planners(runner, seeds=[0])
