@@ -273,16 +273,21 @@ def scene_loader_class() -> Any:
     return loader
 
 
-def metric_cache_tokens(path: str) -> set:
-    """The tokens of a NAVSIM metric cache, from its ``metadata/*.csv`` listing (one file path per
-    entry, ``.../<log>/<scenario type>/<token>/metric_cache.pkl``)."""
-    tokens = set()
+def metric_cache_files(path: str) -> List[str]:
+    """The scene files a NAVSIM metric cache lists in its ``metadata/*.csv`` (its ``file_name`` column, one
+    ``.../<log>/<scenario type>/<token>/metric_cache.pkl`` per scene), as NAVSIM will open them."""
+    import csv
+
+    files: List[str] = []
     for listing in sorted((Path(path) / "metadata").glob("*.csv")):
-        for line in listing.read_text().splitlines():
-            parts = Path(line.strip().strip('"')).parts
-            if len(parts) >= 2 and parts[-1].endswith(".pkl"):
-                tokens.add(parts[-2])
-    return tokens
+        with open(listing, newline="") as handle:
+            files += [(row.get("file_name") or "").strip() for row in csv.DictReader(handle)]
+    return files
+
+
+def metric_cache_tokens(path: str) -> set:
+    """The tokens of a NAVSIM metric cache, from its ``metadata/*.csv`` listing."""
+    return {Path(f).parts[-2] for f in metric_cache_files(path) if len(Path(f).parts) >= 2 and f.endswith(".pkl")}
 
 
 def check_metric_cache_files(path: str) -> None:
@@ -290,18 +295,11 @@ def check_metric_cache_files(path: str) -> None:
     NAVSIM opens it. NAVSIM lists each file by the path its caching run was given, so a cache built with a relative
     ``metric_cache_path`` lists its files relative to the folder it was built from, and NAVSIM scoring from anywhere
     else fails every scene (and then stops with ``KeyError: 'frame_type'``)."""
-    import csv
-
-    missing, listed = [], 0
-    for table in sorted((Path(path) / "metadata").glob("*.csv")):
-        with open(table, newline="") as handle:
-            for row in csv.DictReader(handle):
-                listed += 1
-                if not Path((row.get("file_name") or "").strip()).is_file():
-                    missing.append(row.get("file_name"))
+    listed = metric_cache_files(path)
+    missing = [f for f in listed if not Path(f).is_file()]
     if missing:
         raise ScoringError(
-            f"metric cache {path}: {len(missing)} of the {listed} scene files its metadata CSV lists cannot be opened from "
+            f"metric cache {path}: {len(missing)} of the {len(listed)} scene files its metadata CSV lists cannot be opened from "
             f"{Path.cwd()} (the first: {missing[0]!r}). A cache built with a relative metric_cache_path lists its files "
             "relative to the folder it was built from: run from that folder, or delete the cache and build it again "
             "with an absolute path")

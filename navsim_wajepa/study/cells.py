@@ -88,7 +88,8 @@ class CellStore:
         self.fingerprint = dict(fingerprint)
         self.digest = fingerprint_digest(self.fingerprint)
         # the digests a record or resume point of these settings may carry: this one, and the older records' form
-        self.digests = {self.digest, fingerprint_digest(legacy_form(self.fingerprint))}
+        self.legacy = legacy_form(self.fingerprint)
+        self.digests = {self.digest, fingerprint_digest(self.legacy)}
         self.not_read = not_read or (lambda name: ())
 
     def folder(self, name: str) -> Path:
@@ -113,7 +114,7 @@ class CellStore:
             if saved.get("fingerprint_digest") in self.digests:
                 continue
             recorded = recorded if isinstance(recorded, dict) else {}
-            wanted = legacy_form(self.fingerprint) if _has_dropped_keys(recorded) else self.fingerprint
+            wanted = self.legacy if _has_dropped_keys(recorded) else self.fingerprint
             diff = differences(_read_by(recorded, self.not_read(name)), _read_by(wanted, self.not_read(name)))
             if diff or not recorded:
                 raise StudyStateError(
