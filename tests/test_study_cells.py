@@ -386,6 +386,26 @@ def test_the_pdms_goal_is_wajepa_above_each_baseline_in_the_mean_with_the_interv
     assert pdms_goals({"blind": planners["blind"]}) == []  # no WA-JEPA scored: no goal to judge
 
 
+def test_the_papers_ablation_claims_are_judged_in_pdms_for_every_ablation_scored_higher_is_better():
+    from navsim_wajepa.study.pdms import PDMS_PLANNERS, pdms_goals
+    from navsim_wajepa.study.protocol import PLANNER_KEYS
+
+    assert set(PDMS_PLANNERS) == set(PLANNER_KEYS)  # the ablations are scored too
+
+    def planner(mean, low, high):
+        return {"summary": {"all": {"mean": mean, "ci95_low": low, "ci95_high": high, "n": 3}}}
+
+    planners = {"wajepa": planner(0.82, 0.80, 0.84), "no_stage1": planner(0.70, 0.66, 0.74),
+                "cascaded": planner(0.83, 0.81, 0.85)}
+    checks = {c["goal"]: c for c in pdms_goals(planners)}
+    assert set(checks) == {"paper's claim Stage 1 > no Stage 1 (PDMS, NAVSIM, all held-out scenes)",
+                           "paper's claim joint > cascaded (PDMS, NAVSIM, all held-out scenes)"}  # regression: not scored
+    stage1 = checks["paper's claim Stage 1 > no Stage 1 (PDMS, NAVSIM, all held-out scenes)"]
+    assert stage1["met"] and stage1["numbers"]["intervals_apart"]
+    joint = checks["paper's claim joint > cascaded (PDMS, NAVSIM, all held-out scenes)"]
+    assert not joint["met"] and not joint["numbers"]["intervals_apart"]
+
+
 def test_the_attentive_probe_reads_a_tag_that_is_in_the_features_and_stays_at_chance_when_none_is():
     """The probe's instrument check: a tag written into one token of the features is learned (balanced
     accuracy near 1 on held-out scenes); constant features (the blind encoder's case) give chance."""

@@ -80,6 +80,11 @@ def intervals_separate(better: Mapping[str, float], worse: Mapping[str, float]) 
     return bounds(better)[1] < bounds(worse)[0]
 
 
+# the paper's directional claims (better, worse, claim): judged in held-out ADE here, in PDMS by ``pdms.pdms_goals``
+PAPER_CLAIMS = (("wajepa", "no_stage1", "Stage 1 > no Stage 1"), ("wajepa", "regression", "flow > regression"),
+                ("wajepa", "cascaded", "joint > cascaded"))
+
+
 def goal_checks(summary: Mapping[str, Mapping[str, Mapping[str, dict]]]) -> List[Dict[str, object]]:
     """The study's goals, each with its verdict and the numbers it rests on (``summary``: planner ->
     group -> metric -> statistics)."""
@@ -104,8 +109,7 @@ def goal_checks(summary: Mapping[str, Mapping[str, Mapping[str, dict]]]) -> List
     if a is not None and b is not None:
         add("free-driving scenes: WA-JEPA ADE within 10% of the ego-status MLP's", a["mean"] <= 1.10 * b["mean"],
             {"wajepa": a["mean"], "ego_mlp": b["mean"]})
-    for better, worse, claim in (("wajepa", "no_stage1", "Stage 1 > no Stage 1"), ("wajepa", "regression", "flow > regression"),
-                                 ("wajepa", "cascaded", "joint > cascaded")):
+    for better, worse, claim in PAPER_CLAIMS:
         a, b = stat(better, "all", "ade"), stat(worse, "all", "ade")
         if a is not None and b is not None:
             add(f"paper's claim {claim} (ADE, all held-out scenes)", a["mean"] < b["mean"],

@@ -37,14 +37,14 @@ from ..scoring.plan import find_seed_csv
 from ..scoring.score_csv import SUB_METRIC_NAMES, V1_SUB_METRICS, V2_SUB_METRICS
 from ..scoring.submission import build_submission, write_submission
 from ..world.situations import vision_situations
-from .metrics import group_masks, intervals_separate
-from .protocol import planner
+from .metrics import PAPER_CLAIMS, group_masks, intervals_separate
+from .protocol import PLANNER_KEYS, planner
 from .report import interval_cell
 from .run import TEST_SPLIT
 
 logger = logging.getLogger(__name__)
 
-PDMS_PLANNERS = ("cv", "ego_mlp", "ego_history_mlp", "wajepa", "blind")
+PDMS_PLANNERS = PLANNER_KEYS  # every planner the study ran, the ablations too (the paper's claims are in PDMS)
 METRIC_CACHING_MODULE = "navsim.planning.script.run_metric_caching"
 
 
@@ -118,20 +118,30 @@ def score_planners(runner, seeds: Sequence[int]) -> Dict[str, Any]:
 
 def pdms_goals(planners: Dict[str, Any]) -> List[Dict[str, object]]:
     """The issue's PDMS goal, one check per baseline: WA-JEPA's PDMS on all held-out scenes (the mean over
-    sampling seeds, then over training seeds) above that of blind, the ego-status MLP and constant velocity.
-    The verdict is the means' order, as the goal states it; whether the 95% intervals over training seeds
-    are apart is reported beside it. Higher is better."""
-    mine = ((planners.get("wajepa") or {}).get("summary") or {}).get("all")
+    sampling seeds, then over training seeds) above that of blind, the ego-status MLP and constant velocity;
+    then the paper's directional claims (``PAPER_CLAIMS``) for the ablations that were scored. The verdict is
+    the means' order, as the goal states it; whether the 95% intervals over training seeds are apart is
+    reported beside it. Higher is better."""
+    mine = _all_scenes(planners, "wajepa")
     checks: List[Dict[str, object]] = []
     for other in ("blind", "ego_mlp", "cv"):
-        theirs = ((planners.get(other) or {}).get("summary") or {}).get("all")
+        theirs = _all_scenes(planners, other)
         if mine is None or theirs is None:
             continue
         checks.append({"goal": f"PDMS (NAVSIM, all held-out scenes): WA-JEPA above {other}'s",
                        "met": bool(mine["mean"] > theirs["mean"]),
                        "numbers": {"wajepa": mine["mean"], other: theirs["mean"],
                                    "intervals_apart": intervals_separate(theirs, mine)}})
+    for better, worse, claim in PAPER_CLAIMS:
+        a, b = _all_scenes(planners, better), _all_scenes(planners, worse)
+        if a is not None and b is not None:
+            checks.append({"goal": f"paper's claim {claim} (PDMS, NAVSIM, all held-out scenes)", "met": bool(a["mean"] > b["mean"]),
+                           "numbers": {better: a["mean"], worse: b["mean"], "intervals_apart": intervals_separate(b, a)}})
     return checks
+
+
+def _all_scenes(planners: Dict[str, Any], key: str):
+    return ((planners.get(key) or {}).get("summary") or {}).get("all")
 
 
 def metric_cache_complete(path: Path) -> bool:
