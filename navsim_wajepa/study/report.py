@@ -74,7 +74,8 @@ def results_table(results: Mapping[str, Any]) -> str:
     if results.get("probe", {}).get("sources"):
         lines += ["", *probe_table(results["probe"])]
     if results.get("pdms"):
-        lines += ["", "PDMS, NAVSIM's one-stage scorer on the held-out logs:", "", results["pdms"]["table"]]
+        lines += ["", "PDMS, NAVSIM's one-stage scorer on the held-out logs (NAVSIM v2's one-stage score, its extended "
+                  "PDMS: `wajepa score` labels the same column EPDMS):", "", results["pdms"]["table"]]
         if results["pdms"].get("sub_score_table"):
             lines += ["", "PDMS and NAVSIM's sub-scores, all held-out scenes (read from NAVSIM's CSV columns):", "",
                       results["pdms"]["sub_score_table"]]
