@@ -373,7 +373,7 @@ def test_a_study_folder_gives_its_wajepa_checkpoints_and_mlp_cells_as_planners(w
     from navsim_wajepa.study.protocol import StudySettings
     from navsim_wajepa.study.run import save_mlp
 
-    settings = StudySettings.quick().to_dict()
+    settings = StudySettings.quick().with_overrides(stage2_steps=60).to_dict()  # its checkpoints' names below
     (tmp_path / "results.json").write_text(json.dumps({"settings": settings}))
     torch.manual_seed(0)
     mlp = EgoStatusMLP(hidden=16, state_dim=8 + 4 * 3)

@@ -67,7 +67,7 @@ def test_cells_of_other_settings_are_refused_with_the_differences_named(tmp_path
     same = CellStore(tmp_path / "runs", settings_fingerprint(StudySettings.quick().with_overrides(planners=("cv",)).to_dict()))
     same.check_compatible()  # which planners run does not change what a cell computes
     other = CellStore(tmp_path / "runs", settings_fingerprint(StudySettings.quick().with_overrides(stage2_steps=61).to_dict()))
-    with pytest.raises(StudyStateError, match=r"stage2_steps: 60 -> 61"):
+    with pytest.raises(StudyStateError, match=rf"stage2_steps: {StudySettings.quick().stage2_steps} -> 61"):
         other.check_compatible()
 
 

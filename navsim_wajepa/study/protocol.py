@@ -141,8 +141,10 @@ class StudySettings:
 
     @classmethod
     def quick(cls) -> StudySettings:
+        # a smoke run: every cell and output of the protocol, each trained a few epochs (the steps were halved
+        # from 30 / 60 / 300 / 100 to keep the test suite's largest item small; nothing reads its numbers)
         return cls(train_logs=6, test_logs=3, frames=40, training_seeds=(0, 1), sampling_seeds=(0, 1, 2),
-                   stage1_steps=30, stage2_steps=60, mlp_steps=300, probe_steps=100)
+                   stage1_steps=15, stage2_steps=30, mlp_steps=150, probe_steps=50)
 
     def with_overrides(self, **kwargs: Any) -> StudySettings:
         return replace(self, **kwargs)

@@ -44,7 +44,7 @@ ROWS = [
     (["--stage2-steps", "-5"], "--stage2-steps"),
     (["--planners", "wa-jepa"], "unknown planner"),
     (["--stage1-curve", "20,10"], "--stage1-curve"),
-    (["--stage1-curve", "10,31"], "beyond the budget"),  # --quick's Stage-1 budget is 30 steps
+    (["--stage1-curve", "10,31"], "beyond the budget"),  # --quick's Stage-1 budget is 15 steps
     (["--stage1-only", "--planners", "cv,ego_mlp"], "--stage1-only"),  # nothing with a Stage 1 to run
     (["--stage1-only", "--planners", "wajepa", "--pdms"], "--stage1-only"),  # no planner to score
     (["--set", "agent.no_such_field=1"], "agent.no_such_field is not a setting"),
@@ -126,7 +126,7 @@ def test_resume_with_other_probe_steps_is_refused_for_a_done_probe_cell_alone(tm
     _done_cell(probed, StudySettings.quick(), "probe_stage1/seed_0")
     before = _files(probed)
     code, err = _run(["--quick", "--out", probed, "--no-progress", "--resume", "--probe-steps", "0"], capsys)
-    assert code == 2 and "probe_steps: 100 -> 0" in err and _files(probed) == before
+    assert code == 2 and f"probe_steps: {StudySettings.quick().probe_steps} -> 0" in err and _files(probed) == before
     from navsim_wajepa.study.run import settings_not_read
 
     assert "probe_steps" in settings_not_read("ego_mlp/seed_0") and "probe_steps" in settings_not_read("stage1_paper/seed_0")
