@@ -352,6 +352,16 @@ def test_split_configs_are_navsim_scene_filters_over_the_logs(world):
         assert var in text
 
 
+def test_navsim_training_validates_on_the_last_tenth_of_the_logs_and_never_trains_on_them():
+    from navsim_wajepa.world.splits import train_val_logs
+
+    names = [f"log_{i:03d}" for i in range(108)]
+    train, val = train_val_logs(reversed(names))
+    assert val == names[-11:] and train == names[:-11] and not set(train) & set(val)
+    assert train_val_logs(["b", "a"]) == (["a"], ["b"])  # at least one validation log
+    assert train_val_logs(["a"]) == (["a"], ["a"])  # one log: it trains and validates
+
+
 def test_two_stage_scenes_are_scene_pickles_with_17_character_tokens_and_a_mapping(world):
     info, logs = world
     root = info.two_stage_dir

@@ -3,6 +3,7 @@ what ``write_world`` wrote and how to point NAVSIM at it."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
@@ -47,6 +48,18 @@ def split_yaml(filter_name: str, data_split: str, mapping: Optional[List[list]] 
             for k, (s_now, s_prev) in enumerate(pairs):
                 text += f"{' ' if k == 0 else '    '}- - {_q(s_now)}\n      - {_q(s_prev)}\n"
     return text
+
+
+def train_val_logs(log_names: Sequence[str], val_fraction: float = 0.1) -> Tuple[List[str], List[str]]:
+    """(training logs, validation logs) for NAVSIM's ``run_training.py`` on a synthetic world: the last tenth of
+    the sorted logs (at least one) validate and the rest train; a one-log world trains and validates on it. (One
+    validation log of a large world gives a validation loss too noisy to read a learning curve from: on 47 scenes
+    it ranged from 0.068 to 0.107 over the epochs after the 15th of a 38-epoch run.)"""
+    names = sorted(log_names)
+    if len(names) < 2:
+        return names, names
+    count = max(1, int(math.ceil(val_fraction * len(names))))
+    return names[:-count], names[-count:]
 
 
 @dataclass
@@ -112,8 +125,7 @@ class WorldInfo:
         split = f"train_test_split={self.split_config}"
         # NAVSIM intersects the split's logs with cfg.train_logs / cfg.val_logs (its navtrain
         # log lists), so training on the synthetic logs must name them.
-        names = sorted(self.log_names)
-        train_names, val_names = (names[:-1], names[-1:]) if len(names) > 1 else (names, names)
+        train_names, val_names = train_val_logs(self.log_names)
         logs = f"'train_logs=[{','.join(train_names)}]' 'val_logs=[{','.join(val_names)}]'"
         cmds = [
             f"{script}/run_dataset_caching.py {split} {sp} agent=ego_status_mlp_agent experiment_name=synthetic_dataset_caching worker=sequential",
