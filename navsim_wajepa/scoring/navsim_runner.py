@@ -285,16 +285,17 @@ def metric_cache_files(path: str) -> List[str]:
     return files
 
 
-def metric_cache_tokens(path: str) -> set:
-    """The tokens of a NAVSIM metric cache, from its ``metadata/*.csv`` listing."""
-    return {Path(f).parts[-2] for f in metric_cache_files(path) if len(Path(f).parts) >= 2 and f.endswith(".pkl")}
+def metric_cache_tokens(path: str, files: Optional[Sequence[str]] = None) -> set:
+    """The tokens of a NAVSIM metric cache, from its ``metadata/*.csv`` listing (``files``, where already read)."""
+    listed = metric_cache_files(path) if files is None else files
+    return {Path(f).parts[-2] for f in listed if len(Path(f).parts) >= 2 and f.endswith(".pkl")}
 
 
-def check_metric_cache_files(path: str) -> None:
+def check_metric_cache_files(path: str) -> List[str]:
     """Every scene file that the metadata CSV of the metric cache at ``path`` lists opens from this folder, where
     NAVSIM opens it. NAVSIM lists each file by the path its caching run was given, so a cache built with a relative
     ``metric_cache_path`` lists its files relative to the folder it was built from, and NAVSIM scoring from anywhere
-    else fails every scene (and then stops with ``KeyError: 'frame_type'``)."""
+    else fails every scene (and then stops with ``KeyError: 'frame_type'``). Returns the listing."""
     listed = metric_cache_files(path)
     missing = [f for f in listed if not Path(f).is_file()]
     if missing:
@@ -303,6 +304,7 @@ def check_metric_cache_files(path: str) -> None:
             f"{Path.cwd()} (the first: {missing[0]!r}). A cache built with a relative metric_cache_path lists its files "
             "relative to the folder it was built from: run from that folder, or delete the cache and build it again "
             "with an absolute path")
+    return listed
 
 
 def check_metric_cache(path: str, split: Optional[str] = None, split_tokens: Optional[Sequence[str]] = None) -> None:
@@ -313,9 +315,9 @@ def check_metric_cache(path: str, split: Optional[str] = None, split_tokens: Opt
             "`python $NAVSIM_DEVKIT_ROOT/navsim/planning/script/run_metric_caching.py train_test_split=<split> "
             f"metric_cache_path={path}` (same split as scoring)"
         )
-    check_metric_cache_files(path)
+    listed = check_metric_cache_files(path)
     if split_tokens:
-        cached = metric_cache_tokens(path)
+        cached = metric_cache_tokens(path, listed)
         if cached and not cached & set(split_tokens):
             raise ScoringError(
                 f"the metric cache at {path} holds {len(cached)} tokens, none of them among split {split}'s "
