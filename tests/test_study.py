@@ -96,6 +96,11 @@ def test_study_quick_runs_end_to_end_and_writes_its_table_json_and_plots(quick_s
         assert stats["n"] == expected_runs and np.isfinite(stats["mean"]) and stats["mean"] > 0
     counts = results["world"]["test_scenes_per_group"]
     assert counts["all"] == results["world"]["test_scenes"] > 0 and counts["vision"] > 0
+    from navsim_wajepa.world.splits import split_digest
+
+    digests = results["world"]["digests"]  # the written world's fingerprint, to check it on another machine
+    assert set(digests) == {"study_train", "study_test"} and all(d["files"] > 0 for d in digests.values())
+    assert digests["study_test"] == split_digest(out / "world", "study_test") != digests["study_train"]
     table = (out / "results.md").read_text()
     for text in ("ADE [m] per situation", "Collision rate per situation", "WA-JEPA blind", "Goals"):
         assert text in table

@@ -362,6 +362,32 @@ def test_navsim_training_validates_on_the_last_tenth_of_the_logs_and_never_train
     assert train_val_logs(["a"]) == (["a"], ["a"])  # one log: it trains and validates
 
 
+def test_a_split_digest_is_the_sha256_of_sha256sums_lines_in_bytewise_path_order_and_sees_one_byte(tmp_path):
+    import hashlib
+    import shutil
+    import subprocess
+
+    from navsim_wajepa.world.splits import split_digest
+
+    files = {"navsim_logs/s/b.pkl": b"bb", "navsim_logs/s/a.pkl": b"a", "sensor_blobs/s/log/CAM_F0/0.jpg": b"\xff\xd8",
+             "synthetic_world/s/situations.json": b"{}"}
+    for rel, content in {**files, "navsim_logs/other/z.pkl": b"z", "maps/m.gpkg": b"m"}.items():  # not split s's
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_bytes(content)
+    lines = "".join(f"{hashlib.sha256(files[rel]).hexdigest()}  {rel}\n" for rel in sorted(files))
+    digest = split_digest(tmp_path, "s")
+    assert digest == {"files": 4, "sha256": hashlib.sha256(lines.encode()).hexdigest()[:16]}
+    if shutil.which("sha256sum") and shutil.which("find"):  # the shell command its docstring gives prints the same
+        shell = ("find navsim_logs/s sensor_blobs/s synthetic_world/s -type f | LC_ALL=C sort | xargs -d '\\n' sha256sum "
+                 "| sha256sum | cut -c1-16")
+        printed = subprocess.run(["bash", "-c", shell], cwd=tmp_path, capture_output=True, text=True, check=True).stdout
+        assert printed.strip() == digest["sha256"]
+    (tmp_path / "navsim_logs/s/b.pkl").write_bytes(b"bc")
+    assert split_digest(tmp_path, "s")["sha256"] != digest["sha256"]
+    with pytest.raises(FileNotFoundError, match="'missing'.*navsim_logs/missing/"):
+        split_digest(tmp_path, "missing")
+
+
 def test_two_stage_scenes_are_scene_pickles_with_17_character_tokens_and_a_mapping(world):
     info, logs = world
     root = info.two_stage_dir

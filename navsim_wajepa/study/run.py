@@ -45,6 +45,7 @@ from ..eval.baselines import constant_velocity_trajectory, train_ego_mlp
 from ..fileio import OutputPathError, atomic_write_text
 from ..train.pretrain import Stage1Module
 from ..world.situations import read_situations, situation_tags, vision_situations
+from ..world.splits import split_digest
 from .cells import RESUME, CellStore, StudyStateError, settings_fingerprint
 from .curves import CurveRecorder, LossRecorder, budget_step, curve_summary, stage1_curve_summary
 from .metrics import goal_checks, group_masks, group_values, over_training_seeds, per_scene_metrics
@@ -460,7 +461,8 @@ class StudyRunner:
                         "torch": str(torch.__version__), "python": platform.python_version(), "jobs": self.jobs},
             "world": {"root": str(self.root), "train_scenes": len(self.data.train_set), "test_scenes": len(self.data.test_set),
                       "test_scenes_per_group": counts, "test_vision_scenes_before_the_ego_responds": int(onset.sum()),
-                      "train_tag_shares": self.data.train_tag_shares},
+                      "train_tag_shares": self.data.train_tag_shares,
+                      "digests": {split: split_digest(self.root, split) for split in (TRAIN_SPLIT, TEST_SPLIT)}},
             "planners": {key: {"label": planner(key).label, "runs": self.runs[key], "summary": summary[key]} for key in self.runs},
             "curves": curves,
             "probe": probe_summary(self.probes, self.data.test_tags),

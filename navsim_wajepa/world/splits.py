@@ -3,10 +3,38 @@ what ``write_world`` wrote and how to point NAVSIM at it."""
 
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
+
+SPLIT_FOLDERS = ("navsim_logs", "sensor_blobs", "synthetic_world")  # what a split owns under the data root
+
+
+def split_digest(root, split: str) -> Dict[str, object]:
+    """The fingerprint of the written split ``split`` under ``root``: its file count and the first 16 hex
+    digits of the sha256 of ``sha256sum``'s lines (``<sha256>  <path>``) for every file of its
+    ``navsim_logs/``, ``sensor_blobs/`` and ``synthetic_world/`` folders, in bytewise path order. From
+    ``root`` the shell prints the same digest with ``find navsim_logs/<split> sensor_blobs/<split>
+    synthetic_world/<split> -type f | LC_ALL=C sort | xargs -d '\\n' sha256sum | sha256sum | cut -c1-16``.
+    A world written again from the same settings, on another machine, has the same digest. The maps,
+    shared by both splits, are left out."""
+    root = Path(root)
+    files = sorted(p.relative_to(root).as_posix() for folder in SPLIT_FOLDERS
+                   for p in (root / folder / split).rglob("*") if p.is_file())
+    if not files:
+        expected = ", ".join(f"{folder}/{split}/" for folder in SPLIT_FOLDERS)
+        raise FileNotFoundError(f"split_digest: no files of split {split!r} under {root} (expected {expected})")
+    lines = hashlib.sha256()
+    for rel in files:
+        content = hashlib.sha256()
+        with open(root / rel, "rb") as handle:
+            for block in iter(lambda: handle.read(1 << 20), b""):
+                content.update(block)
+        lines.update(f"{content.hexdigest()}  {rel}\n".encode())
+    return {"files": len(files), "sha256": lines.hexdigest()[:16]}
+
 
 # --------------------------------------------------------------------------------------------
 # NAVSIM configs
