@@ -1,5 +1,6 @@
-"""The NAVSIM split and scene-filter configs (yaml) of a written world, and ``WorldInfo``:
-what ``write_world`` wrote and how to point NAVSIM at it."""
+"""The NAVSIM split and scene-filter configs (yaml) of a written world, ``WorldInfo``: what
+``write_world`` wrote and how to point NAVSIM at it, and ``split_digest``: the fingerprint of a
+written split."""
 
 from __future__ import annotations
 
