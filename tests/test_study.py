@@ -57,6 +57,14 @@ def test_goal_checks_name_what_they_compare_and_say_so_when_a_goal_is_missed():
     assert checks["free-driving scenes: WA-JEPA ADE within 10% of the ego-status MLP's"] is False  # 0.9 > 0.77
     assert checks["paper's claim flow > regression (ADE, all held-out scenes)"] is False
     assert not any("cascaded" in goal for goal in checks)  # a planner that did not run is not judged
+    assert not any("regression_blind" in goal for goal in checks)
+    summary["regression"]["vision"] = {"ade": s(1.1), "collision_rate": s(0.08)}
+    summary["regression_blind"] = {"vision": {"ade": s(1.3), "collision_rate": s(0.085)}}
+    twin = {c["goal"]: c for c in goal_checks(summary)}
+    assert twin["vision scenes: regression ade below regression_blind's, 95% intervals apart"]["met"] is True
+    assert twin["vision scenes: regression collision_rate below regression_blind's, 95% intervals apart"]["met"] is False
+    assert twin["vision scenes: regression ade below regression_blind's, 95% intervals apart"]["numbers"] == {
+        "regression": 1.1, "regression_blind": 1.3}
     summary["wajepa"]["vision"]["ade"] = {"mean": 1.0, "ci95_low": None, "ci95_high": None, "n": 1}
     one_seed = {c["goal"]: c["met"] for c in goal_checks(summary)}
     assert one_seed["vision scenes: WA-JEPA ade below blind's, 95% intervals apart"] is None  # no interval: n/a
@@ -68,6 +76,9 @@ def test_every_planner_is_one_switch_of_the_paper_recipe():
     for key in ("blind", "regression", "cascaded", "causal"):
         assert len(planner(key).agent) == 1, key
     assert planner("no_stage1").stage1 is None
+    twin = planner("regression_blind")  # regression's blind twin: regression's switch and blind's, nothing else
+    assert twin.agent == {**planner("regression").agent, **planner("blind").agent}
+    assert twin.stage1 == {**planner("regression").stage1, **planner("blind").stage1}
     with pytest.raises(ValueError, match="unknown planner"):
         planner("wa-jepa")
 

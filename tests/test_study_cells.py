@@ -384,6 +384,9 @@ def test_the_pdms_goal_is_wajepa_above_each_baseline_in_the_mean_with_the_interv
     planners["ego_mlp"] = planner(0.83, 0.82, 0.84)  # higher is better: an MLP above WA-JEPA fails the goal
     assert [c["met"] for c in pdms_goals(planners)] == [True, False, True]
     assert pdms_goals({"blind": planners["blind"]}) == []  # no WA-JEPA scored: no goal to judge
+    twin = pdms_goals({"regression": planner(0.85, 0.84, 0.86), "regression_blind": planner(0.84, 0.80, 0.88)})
+    assert [c["goal"] for c in twin] == ["PDMS (NAVSIM, all held-out scenes): regression above regression_blind's"]
+    assert twin[0]["met"] and not twin[0]["numbers"]["intervals_apart"]  # above in the mean, intervals overlapping
 
 
 def test_the_papers_ablation_claims_are_judged_in_pdms_for_every_ablation_scored_higher_is_better():

@@ -80,6 +80,10 @@ def intervals_separate(better: Mapping[str, float], worse: Mapping[str, float]) 
     return bounds(better)[1] < bounds(worse)[0]
 
 
+# the vision goal's pairs (seeing, other): WA-JEPA against its blind twin and the ego-status MLP (the issue's goal),
+# then the regression variant against its own blind twin (do the cameras count where the future is regressed?)
+VISION_PAIRS = (("wajepa", "blind"), ("wajepa", "ego_mlp"), ("regression", "regression_blind"))
+
 # the paper's directional claims (better, worse, claim): judged in held-out ADE here, in PDMS by ``pdms.pdms_goals``
 PAPER_CLAIMS = (("wajepa", "no_stage1", "Stage 1 > no Stage 1"), ("wajepa", "regression", "flow > regression"),
                 ("wajepa", "cascaded", "joint > cascaded"))
@@ -97,14 +101,15 @@ def goal_checks(summary: Mapping[str, Mapping[str, Mapping[str, dict]]]) -> List
         checks.append({"goal": goal, "met": bool(ok) if ok is not None else None, "numbers": numbers})
 
     for metric in ("ade", "collision_rate"):
-        for other in ("blind", "ego_mlp"):
-            a, b = stat("wajepa", "vision", metric), stat(other, "vision", metric)
+        for mine, other in VISION_PAIRS:
+            a, b = stat(mine, "vision", metric), stat(other, "vision", metric)
             if a is None or b is None:
                 continue
             # one training seed gives no interval: the goal cannot be judged (n/a), not met by default
             verdict = None if a["n"] < 2 else a["mean"] < b["mean"] and intervals_separate(a, b)
-            add(f"vision scenes: WA-JEPA {metric} below {other}'s, 95% intervals apart", verdict,
-                {"wajepa": a["mean"], other: b["mean"]})
+            name = "WA-JEPA" if mine == "wajepa" else mine
+            add(f"vision scenes: {name} {metric} below {other}'s, 95% intervals apart", verdict,
+                {mine: a["mean"], other: b["mean"]})
     a, b = stat("wajepa", "free", "ade"), stat("ego_mlp", "free", "ade")
     if a is not None and b is not None:
         add("free-driving scenes: WA-JEPA ADE within 10% of the ego-status MLP's", a["mean"] <= 1.10 * b["mean"],

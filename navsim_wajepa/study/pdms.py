@@ -132,6 +132,12 @@ def pdms_goals(planners: Dict[str, Any]) -> List[Dict[str, object]]:
                        "met": bool(mine["mean"] > theirs["mean"]),
                        "numbers": {"wajepa": mine["mean"], other: theirs["mean"],
                                    "intervals_apart": intervals_separate(theirs, mine)}})
+    seeing, blind = _all_scenes(planners, "regression"), _all_scenes(planners, "regression_blind")
+    if seeing is not None and blind is not None:
+        checks.append({"goal": "PDMS (NAVSIM, all held-out scenes): regression above regression_blind's",
+                       "met": bool(seeing["mean"] > blind["mean"]),
+                       "numbers": {"regression": seeing["mean"], "regression_blind": blind["mean"],
+                                   "intervals_apart": intervals_separate(blind, seeing)}})
     for better, worse, claim in PAPER_CLAIMS:
         a, b = _all_scenes(planners, better), _all_scenes(planners, worse)
         if a is not None and b is not None:

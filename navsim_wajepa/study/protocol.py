@@ -15,7 +15,9 @@ The planners (``PLANNERS``):
 - ``no_stage1``: Stage 2 alone from random weights (no released V-JEPA 2 weights at this size);
 - ``regression``: regression instead of flow for the future latents (Stage 1 and Stage 2);
 - ``cascaded``: a separate future predictor (Stage 1's) feeding an action-only predictor;
-- ``causal``: the causal context (speed variant) instead of full joint attention (Stage 1 and 2).
+- ``causal``: the causal context (speed variant) instead of full joint attention (Stage 1 and 2);
+- ``regression_blind``: ``regression`` with ``blind``'s grey cameras: the twin that tells how much of
+  regression's gain comes from the cameras (docs/study.md, "The cameras under regression").
 
 Every trained planner is trained with each of the training seeds and sampled with the sampling seeds.
 One CPU-sized configuration serves every variant; only the variant's switch differs.
@@ -55,6 +57,8 @@ PLANNERS: Tuple[Planner, ...] = (
     Planner("cascaded", "cascaded instead of joint", "wajepa", agent={"stage2_design": "cascaded"}, stage1={}),
     Planner("causal", "causal context instead of full joint", "wajepa", agent={"causal_context": True},
             stage1={"causal_context": True}),
+    Planner("regression_blind", "regression instead of flow, blind", "wajepa",
+            agent={"blind": True, "future_objective": "regression"}, stage1={"blind": True, "future_objective": "regression"}),
 )
 PLANNER_KEYS = tuple(p.key for p in PLANNERS)
 
