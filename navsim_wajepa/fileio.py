@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import _compat_pickle
 import contextlib
+import hashlib
 import importlib
 import io
 import operator
@@ -116,6 +117,15 @@ def file_kind(path: PathLike) -> str:
     if text.lstrip("\ufeff \t\r\n")[:1] in ("{", "["):
         return "JSON"
     return "text"
+
+
+def file_sha256(path: PathLike) -> str:
+    """The sha256 hex digest of a file's bytes (what ``sha256sum`` prints), read in 1-MiB blocks."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 def _same_file(a: Path, b: Path) -> bool:

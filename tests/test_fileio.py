@@ -3,7 +3,7 @@ import stat
 
 import pytest
 
-from navsim_wajepa.fileio import atomic_path, atomic_write_bytes, atomic_write_text
+from navsim_wajepa.fileio import atomic_path, atomic_write_bytes, atomic_write_text, file_sha256
 
 
 def _umask() -> int:
@@ -70,3 +70,14 @@ def test_suffix_names_the_temporary_file_and_a_recreated_temporary_file_is_renam
     assert target.read_bytes() == b"data"
     assert _mode(target) == 0o666 & ~_umask()
     assert [p.name for p in tmp_path.iterdir()] == ["map.gpkg"]
+
+
+def test_file_sha256_is_what_sha256sum_prints_across_block_boundaries(tmp_path):
+    import hashlib
+
+    for size in (0, 1, (1 << 20) - 1, 1 << 20, (1 << 20) + 1, 3 << 20):
+        data = bytes(range(256)) * (size // 256) + bytes(size % 256)
+        path = tmp_path / f"f{size}"
+        path.write_bytes(data)
+        assert file_sha256(path) == hashlib.sha256(data).hexdigest(), size
+

@@ -285,10 +285,14 @@ def metric_cache_files(path: str) -> List[str]:
     return files
 
 
-def metric_cache_tokens(path: str, files: Optional[Sequence[str]] = None) -> set:
-    """The tokens of a NAVSIM metric cache, from its ``metadata/*.csv`` listing (``files``, where already read)."""
-    listed = metric_cache_files(path) if files is None else files
-    return {Path(f).parts[-2] for f in listed if len(Path(f).parts) >= 2 and f.endswith(".pkl")}
+def listed_tokens(files: Sequence[str]) -> set:
+    """The scene tokens a metric cache's ``metadata/*.csv`` listing names (``.../<token>/metric_cache.pkl``)."""
+    return {Path(f).parts[-2] for f in files if len(Path(f).parts) >= 2 and f.endswith(".pkl")}
+
+
+def metric_cache_tokens(path: str) -> set:
+    """The tokens of the NAVSIM metric cache at ``path``, from its ``metadata/*.csv`` listing."""
+    return listed_tokens(metric_cache_files(path))
 
 
 def check_metric_cache_files(path: str) -> List[str]:
@@ -317,7 +321,7 @@ def check_metric_cache(path: str, split: Optional[str] = None, split_tokens: Opt
         )
     listed = check_metric_cache_files(path)
     if split_tokens:
-        cached = metric_cache_tokens(path, listed)
+        cached = listed_tokens(listed)
         if cached and not cached & set(split_tokens):
             raise ScoringError(
                 f"the metric cache at {path} holds {len(cached)} tokens, none of them among split {split}'s "

@@ -6,14 +6,13 @@ one file in both the main and the ``--no-human-filter`` group."""
 
 from __future__ import annotations
 
-import hashlib
 import os
 import re
 from typing import Dict, Sequence
 
 import pandas as pd
 
-from ..fileio import UsageError
+from ..fileio import UsageError, file_sha256
 
 
 class ScoreRowsError(UsageError):
@@ -82,11 +81,6 @@ def check_summary_agrees(path: str, rows: pd.DataFrame, summary: Dict[str, float
                                  "contradicts itself (edited, or rows added or dropped?)")
 
 
-def file_digest(path: str) -> str:
-    with open(path, "rb") as handle:
-        return hashlib.sha256(handle.read()).hexdigest()
-
-
 _SEED_DIR = re.compile(r"^seed_(\d+)$")
 
 
@@ -98,7 +92,7 @@ def check_distinct_files(groups: Dict[str, Sequence[str]]) -> None:
     by_seed_dir: Dict[str, str] = {}
     for group, paths in groups.items():
         for path in paths:
-            digest = file_digest(path)
+            digest = file_sha256(path)
             if digest in by_digest:
                 raise ScoreRowsError(f"{path} ({group}) has the same content as {by_digest[digest]}: one run given "
                                      "twice would count as two seeds; give each seed's CSV once")
@@ -113,4 +107,4 @@ def check_distinct_files(groups: Dict[str, Sequence[str]]) -> None:
                 by_seed_dir[key] = path
 
 
-__all__ = ["ScoreRowsError", "check_scenario_rows", "check_summary_agrees", "check_distinct_files", "file_digest"]
+__all__ = ["ScoreRowsError", "check_scenario_rows", "check_summary_agrees", "check_distinct_files"]

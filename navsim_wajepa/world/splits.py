@@ -10,6 +10,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
 
+from navsim_wajepa.fileio import file_sha256
+
 SPLIT_FOLDERS = ("navsim_logs", "sensor_blobs", "synthetic_world")  # what a split owns under the data root
 
 
@@ -29,11 +31,7 @@ def split_digest(root, split: str) -> Dict[str, object]:
         raise FileNotFoundError(f"split_digest: no files of split {split!r} under {root} (expected {expected})")
     lines = hashlib.sha256()
     for rel in files:
-        content = hashlib.sha256()
-        with open(root / rel, "rb") as handle:
-            for block in iter(lambda: handle.read(1 << 20), b""):
-                content.update(block)
-        lines.update(f"{content.hexdigest()}  {rel}\n".encode())
+        lines.update(f"{file_sha256(root / rel)}  {rel}\n".encode())
     return {"files": len(files), "sha256": lines.hexdigest()[:16]}
 
 
