@@ -89,6 +89,9 @@ def test_the_tiny_preset_is_read_from_its_yaml():
     assert config.encoder_arch == raw["encoder_arch"] == "vit_tiny"
     assert list(config.image_size) == raw["image_size"] and config.seed == 3
     assert config.activation_checkpointing is False
+    # the toy scale's evidenced departure from the paper (docs/study.md, "The cameras under regression")
+    assert config.future_objective == raw["future_objective"] == "regression"
+    assert WAJEPAAgentConfig().future_objective == "flow"  # the paper's full-size default stays flow
 
 
 def test_stage1_tiny_yaml_agrees_with_the_tiny_agent_preset():
@@ -98,7 +101,7 @@ def test_stage1_tiny_yaml_agrees_with_the_tiny_agent_preset():
     stage1 = OmegaConf.to_container(OmegaConf.load(stage1_dir / "pretrain_tiny.yaml").model)
     tiny = agent_preset_overrides("wa_jepa_agent_tiny")
     shared = set(stage1) & set(tiny)
-    assert {"encoder_arch", "predictor_width", "predictor_depth", "predictor_heads"} <= shared
+    assert {"encoder_arch", "predictor_width", "predictor_depth", "predictor_heads", "future_objective"} <= shared
     assert {key: stage1[key] for key in shared} == {key: tiny[key] for key in shared}
 
 

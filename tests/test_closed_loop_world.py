@@ -387,6 +387,7 @@ def test_a_study_folder_gives_its_wajepa_checkpoints_and_mlp_cells_as_planners(w
     assert by_label["ego_history_mlp-seed1"].kind == "mlp"
     blind = by_label["blind-seed0"]
     assert blind.kind == "client" and "config.blind=true" in blind.overrides
+    assert "config.future_objective=flow" in blind.overrides  # the study's blind, not the tiny preset's regression
     assert f"config.image_size=[{settings['image_size'][0]},{settings['image_size'][1]}]" in blind.overrides
     # the MLP plans from the ego status and history the client builds, as the study trained it
     sim = WorldSim(world, _episode(world, PEDESTRIAN), image_size=(36, 64))

@@ -83,6 +83,27 @@ def test_every_planner_is_one_switch_of_the_paper_recipe():
         planner("wa-jepa")
 
 
+def test_the_studys_planners_are_the_papers_recipe_and_its_switches_where_the_tiny_preset_departs(tmp_path):
+    """The tiny presets regress the future latents (the toy scale's evidence); the study's ``wajepa`` stays the
+    paper's flow, in Stage 2 and in Stage 1, and each variant is its own switch."""
+    from navsim_wajepa.agent.config import agent_preset_overrides
+    from navsim_wajepa.study.protocol import PRESET_NOT_RECIPE
+    from navsim_wajepa.study.run import agent_config
+    from navsim_wajepa.study.stage1 import stage1_config
+
+    assert agent_preset_overrides("wa_jepa_agent_tiny")["future_objective"] == "regression"
+    settings = StudySettings.quick()
+    assert not set(settings.agent) & set(PRESET_NOT_RECIPE)
+    stats = {"action_mean": [0.0, 0.0, 0.0], "action_std": [1.0, 1.0, 1.0]}
+    expected = {"wajepa": "flow", "blind": "flow", "cascaded": "flow", "regression": "regression",
+                "regression_blind": "regression"}
+    for key, objective in expected.items():
+        p = planner(key)
+        assert agent_config(settings, p, stats, None).future_objective == objective, key
+        cfg = stage1_config(tmp_path, tmp_path / key, settings, p.stage1, seed=0)
+        assert cfg.model.future_objective == objective, key
+
+
 @pytest.fixture(scope="module")
 def quick_study(tmp_path_factory, quick_world):
     import shutil

@@ -3,6 +3,7 @@
 # frame), learning rates for training from scratch on a CPU (the paper's are for fine-tuning Meta's weights), and a
 # cosine over the study's Stage-2 budget: 12000 optimiser steps of batch 16 (`dataloader.params.batch_size=16`),
 # 36 passes over the study world's 5292 training scenes. On another world, set total_steps to epochs x batches per epoch.
+# Unlike the paper's recipe, it regresses the future latents (below).
 defaults:
   - wa_jepa_agent
   - _self_
@@ -22,3 +23,7 @@ config:
   ema_momentum_start: 0.99
   ema_momentum_end: 0.99
   autocast_dtype: null
+  # regression for the future latents, not the paper's flow: at this size it learns more from its cameras and is
+  # the best planner in NAVSIM's scorer (docs/study.md, "The cameras under regression"); `wajepa study` keeps the
+  # paper's flow for its `wajepa` planner
+  future_objective: regression

@@ -133,7 +133,7 @@ def study_planners(study: Path) -> Tuple[Path, str, List[PlannerSpec]]:
             base.append(f"config.{key}={agent[key]}")
     base += [f"+config.encoder_overrides.{k}={v}" for k, v in (agent.get("encoder_overrides") or {}).items()]
     from ..study.cells import StudyStateError
-    from ..study.protocol import PLANNER_KEYS
+    from ..study.protocol import PLANNER_KEYS, recipe_pins
     from ..study.run import MLP_WEIGHTS, final_checkpoint
 
     specs = []
@@ -146,7 +146,8 @@ def study_planners(study: Path) -> Tuple[Path, str, List[PlannerSpec]]:
             continue
         if p.kind != "wajepa":
             continue
-        switches = [f"config.{k}={json.dumps(v) if isinstance(v, bool) else v}" for k, v in p.agent.items()]
+        switches = [f"config.{k}={json.dumps(v) if isinstance(v, bool) else v}"
+                    for k, v in {**recipe_pins(p.agent), **p.agent}.items()]  # the planner, not the tiny preset
         for seed_dir in sorted((study / "runs" / key).glob("seed_*")):
             if not any((seed_dir / "checkpoints").glob("*.ckpt")):
                 continue  # a cell that has not trained yet

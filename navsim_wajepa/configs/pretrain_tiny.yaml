@@ -1,5 +1,6 @@
 # CPU-sized Stage 1 for the synthetic world (`wajepa make-world`): the Stage 1 of `wajepa study` (docs/study.md):
-# tiny ViT, 32x64 images, batch 16, learning rates for training from scratch, 2000 steps.
+# tiny ViT, 32x64 images, batch 16, learning rates for training from scratch, 2000 steps, and the future latents
+# regressed, as the study's `regression` variant does (the study's own `wajepa` keeps the paper's flow).
 defaults:
   - pretrain
   - _self_
@@ -19,6 +20,7 @@ model:
   predictor_heads: 4
   ema_momentum_start: 0.99
   ema_momentum_end: 0.99
+  future_objective: regression  # as wa_jepa_agent_tiny's (docs/study.md, "The cameras under regression")
 optim:
   lr_encoder: 1.0e-3
   lr_scene_projector: 3.0e-3

@@ -74,6 +74,20 @@ OPEN_LOOP_NOISE = ("shared", "per_scene")
 # the tiny preset's keys the study sets from its own settings (``image_size``, ``stage2_steps``), so they are not
 # part of its agent settings (older records carry them: ``cells.DROPPED_AGENT_KEYS``)
 STUDY_SETS_ITSELF = ("image_size", "total_steps")
+# where the tiny presets depart from the paper's recipe on the study's evidence (they regress the future latents:
+# docs/study.md, "The cameras under regression"), the study does not follow them: its ``wajepa`` is the paper's recipe
+# and every variant one switch of it. ``recipe_pins`` gives a variant's value of these keys.
+PRESET_NOT_RECIPE = ("future_objective",)
+
+
+def recipe_pins(switches: Dict[str, Any]) -> Dict[str, Any]:
+    """The values of ``PRESET_NOT_RECIPE`` of a variant whose switches (``Planner.agent`` or ``Planner.stage1``)
+    are ``switches``: its own where it sets one, the paper's recipe (the agent's defaults) otherwise. What a
+    config built on the tiny presets sets, so that it trains and runs the planner, not the preset."""
+    from ..agent.config import WAJEPAAgentConfig
+
+    defaults = WAJEPAAgentConfig()
+    return {key: switches.get(key, getattr(defaults, key)) for key in PRESET_NOT_RECIPE}
 
 # The settings a kind of cell never reads. A done cell is kept by ``--resume``, or taken over from another
 # study folder of the same world, when every *other* setting agrees: a blind cell does not depend on the
@@ -134,7 +148,8 @@ class StudySettings:
     # fine-tuning ones (the preset now has the same: it follows the study, and the study states its own); the
     # image size and the step budget are the settings' own (image_size, stage2_steps), not the preset's
     agent: Dict[str, Any] = field(default_factory=lambda: dict(
-        {k: v for k, v in agent_preset_overrides("wa_jepa_agent_tiny").items() if k not in STUDY_SETS_ITSELF},
+        {k: v for k, v in agent_preset_overrides("wa_jepa_agent_tiny").items()
+         if k not in STUDY_SETS_ITSELF + PRESET_NOT_RECIPE},
         lr_encoder=1e-3, lr_scene_projector=3e-3, lr_predictor=3e-3, warmup_steps=50))
     stage1_optim: Dict[str, Any] = field(default_factory=lambda: dict(
         lr_encoder=1e-3, lr_scene_projector=3e-3, lr_predictor=3e-3, warmup_steps=20))

@@ -13,7 +13,7 @@ import torch
 from ..train.pretrain import compose_config, run_pretrain
 from .cells import RESUME
 from .curves import LossRecorder, Stage1CurveRecorder
-from .protocol import StudySettings
+from .protocol import StudySettings, recipe_pins
 from .resume import ResumePoint
 
 TRAIN_SPLIT, TEST_SPLIT = "study_train", "study_test"
@@ -56,7 +56,8 @@ def stage1_config(root: Path, out: Path, settings: StudySettings, overrides: Dic
     if a.get("encoder_overrides"):  # Stage 1 trains the encoder Stage 2 loads: the same architecture
         cli += [f"+model.encoder_overrides.{k}={json.dumps(v)}" for k, v in a["encoder_overrides"].items()]
     cli += [f"optim.{k}={v}" for k, v in settings.stage1_optim.items()]
-    cli += [f"model.{k}={json.dumps(v) if isinstance(v, bool) else v}" for k, v in overrides.items()]
+    switches = {**recipe_pins(overrides), **overrides}  # the planner's Stage 1, not the preset's
+    cli += [f"model.{k}={json.dumps(v) if isinstance(v, bool) else v}" for k, v in switches.items()]
     return compose_config(cli, "pretrain_tiny")
 
 
