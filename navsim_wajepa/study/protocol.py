@@ -28,7 +28,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from typing import Any, Dict, Optional, Tuple
 
-from ..agent.config import agent_preset_overrides
+from ..agent.config import WAJEPAAgentConfig, agent_preset_overrides
 
 PAPER_RECIPE: Dict[str, Any] = {}  # the agent's defaults are the paper's: joint, flow, full joint attention
 
@@ -84,10 +84,9 @@ def recipe_pins(switches: Dict[str, Any]) -> Dict[str, Any]:
     """The values of ``PRESET_NOT_RECIPE`` of a variant whose switches (``Planner.agent`` or ``Planner.stage1``)
     are ``switches``: its own where it sets one, the paper's recipe (the agent's defaults) otherwise. What a
     config built on the tiny presets sets, so that it trains and runs the planner, not the preset."""
-    from ..agent.config import WAJEPAAgentConfig
-
     defaults = WAJEPAAgentConfig()
     return {key: switches.get(key, getattr(defaults, key)) for key in PRESET_NOT_RECIPE}
+
 
 # The settings a kind of cell never reads. A done cell is kept by ``--resume``, or taken over from another
 # study folder of the same world, when every *other* setting agrees: a blind cell does not depend on the
