@@ -84,6 +84,11 @@ def intervals_separate(better: Mapping[str, float], worse: Mapping[str, float]) 
 # then the regression variant against its own blind twin (do the cameras count where the future is regressed?)
 VISION_PAIRS = (("wajepa", "blind"), ("wajepa", "ego_mlp"), ("regression", "regression_blind"))
 
+def goal_name(key: str) -> str:
+    """How a goal's text names planner ``key`` (WA-JEPA by its name, the others by their keys)."""
+    return "WA-JEPA" if key == "wajepa" else key
+
+
 # the paper's directional claims (better, worse, claim): judged in held-out ADE here, in PDMS by ``pdms.pdms_goals``
 PAPER_CLAIMS = (("wajepa", "no_stage1", "Stage 1 > no Stage 1"), ("wajepa", "regression", "flow > regression"),
                 ("wajepa", "cascaded", "joint > cascaded"))
@@ -107,8 +112,7 @@ def goal_checks(summary: Mapping[str, Mapping[str, Mapping[str, dict]]]) -> List
                 continue
             # one training seed gives no interval: the goal cannot be judged (n/a), not met by default
             verdict = None if a["n"] < 2 else a["mean"] < b["mean"] and intervals_separate(a, b)
-            name = "WA-JEPA" if mine == "wajepa" else mine
-            add(f"vision scenes: {name} {metric} below {other}'s, 95% intervals apart", verdict,
+            add(f"vision scenes: {goal_name(mine)} {metric} below {other}'s, 95% intervals apart", verdict,
                 {mine: a["mean"], other: b["mean"]})
     a, b = stat("wajepa", "free", "ade"), stat("ego_mlp", "free", "ade")
     if a is not None and b is not None:

@@ -37,7 +37,7 @@ from ..scoring.plan import find_seed_csv
 from ..scoring.score_csv import SUB_METRIC_NAMES, V1_SUB_METRICS, V2_SUB_METRICS
 from ..scoring.submission import build_submission, write_submission
 from ..world.situations import vision_situations
-from .metrics import PAPER_CLAIMS, group_masks, intervals_separate
+from .metrics import PAPER_CLAIMS, goal_name, group_masks, intervals_separate
 from .protocol import PLANNER_KEYS, planner
 from .report import interval_cell
 from .run import TEST_SPLIT
@@ -116,28 +116,25 @@ def score_planners(runner, seeds: Sequence[int]) -> Dict[str, Any]:
             "sub_score_table": sub_score_table(results)}
 
 
+# the PDMS goal's pairs (seeing, other): WA-JEPA against blind, the ego-status MLP and constant velocity (the issue's
+# goal), then the regression variant against its own blind twin, as ``metrics.VISION_PAIRS``
+PDMS_PAIRS = (("wajepa", "blind"), ("wajepa", "ego_mlp"), ("wajepa", "cv"), ("regression", "regression_blind"))
+
+
 def pdms_goals(planners: Dict[str, Any]) -> List[Dict[str, object]]:
     """The issue's PDMS goal, one check per baseline: WA-JEPA's PDMS on all held-out scenes (the mean over
-    sampling seeds, then over training seeds) above that of blind, the ego-status MLP and constant velocity;
-    then the paper's directional claims (``PAPER_CLAIMS``) for the ablations that were scored. The verdict is
-    the means' order, as the goal states it; whether the 95% intervals over training seeds are apart is
-    reported beside it. Higher is better."""
-    mine = _all_scenes(planners, "wajepa")
+    sampling seeds, then over training seeds) above that of blind, the ego-status MLP and constant velocity, and
+    the regression variant's above its blind twin's (``PDMS_PAIRS``); then the paper's directional claims
+    (``PAPER_CLAIMS``) for the ablations that were scored. The verdict is the means' order, as the goal states
+    it; whether the 95% intervals over training seeds are apart is reported beside it. Higher is better."""
     checks: List[Dict[str, object]] = []
-    for other in ("blind", "ego_mlp", "cv"):
-        theirs = _all_scenes(planners, other)
-        if mine is None or theirs is None:
+    for seeing, other in PDMS_PAIRS:
+        a, b = _all_scenes(planners, seeing), _all_scenes(planners, other)
+        if a is None or b is None:
             continue
-        checks.append({"goal": f"PDMS (NAVSIM, all held-out scenes): WA-JEPA above {other}'s",
-                       "met": bool(mine["mean"] > theirs["mean"]),
-                       "numbers": {"wajepa": mine["mean"], other: theirs["mean"],
-                                   "intervals_apart": intervals_separate(theirs, mine)}})
-    seeing, blind = _all_scenes(planners, "regression"), _all_scenes(planners, "regression_blind")
-    if seeing is not None and blind is not None:
-        checks.append({"goal": "PDMS (NAVSIM, all held-out scenes): regression above regression_blind's",
-                       "met": bool(seeing["mean"] > blind["mean"]),
-                       "numbers": {"regression": seeing["mean"], "regression_blind": blind["mean"],
-                                   "intervals_apart": intervals_separate(blind, seeing)}})
+        checks.append({"goal": f"PDMS (NAVSIM, all held-out scenes): {goal_name(seeing)} above {other}'s",
+                       "met": bool(a["mean"] > b["mean"]),
+                       "numbers": {seeing: a["mean"], other: b["mean"], "intervals_apart": intervals_separate(b, a)}})
     for better, worse, claim in PAPER_CLAIMS:
         a, b = _all_scenes(planners, better), _all_scenes(planners, worse)
         if a is not None and b is not None:
