@@ -23,6 +23,7 @@ COMMANDS: Dict[str, Tuple[str, str]] = {
     "stats": ("navsim_wajepa.scoring.score_csv:stats_cli", "seed statistics of NAVSIM score CSVs"),
     "demo": ("navsim_wajepa.demo:demo_cli", "the whole pipeline on the embedded synthetic world (CPU)"),
     "study": ("navsim_wajepa.study.main:study_cli", "does it learn from its cameras? the toy-scale study of the paper's claims"),
+    "footprint": ("navsim_wajepa.study.footprint:footprint_cli", "pixels a study's people take at the model's image size, and whom the plans hit"),
     "hugsim-stats": ("navsim_wajepa.closed_loop.hugsim_stats:hugsim_stats_cli", "HD-Score tables of HUGSIM closed-loop results"),
     "closed-loop": ("navsim_wajepa.closed_loop.drive:closed_loop_cli", "closed loop on the synthetic world, HUGSIM's protocol and HD-Score"),
     "profile": ("navsim_wajepa.eval.profile:profile_cli", "FLOPs, memory, time and GPU-hour projections of an agent config"),

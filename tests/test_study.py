@@ -179,3 +179,21 @@ def test_pdms_scores_the_agents_own_noise_when_the_open_loop_measure_drew_noise_
     with pytest.raises(StudyStateError, match="step=61"):
         runner.agent_predictions("blind", 0)
 
+
+
+def test_the_footprint_look_reads_each_planners_collision_rate_back_from_its_cells(quick_study):
+    """``wajepa footprint`` recomputes nothing the study measured differently: on the scenes of one tag its
+    collision rate per planner is the study's own (results.json)."""
+    from navsim_wajepa.study.footprint import pedestrian_look
+
+    results = json.loads((quick_study / "results.json").read_text())
+    counts = results["world"]["test_scenes_per_group"]
+    tag = next(t for t in ("pedestrian", "red_light", "lead_vehicle", "turn", "free") if counts.get(t))
+    look = pedestrian_look(quick_study, ("regression", "regression_blind"), tag=tag)
+    assert len(look["scenes"]) == counts[tag] and look["image_size"] == list(StudySettings.quick().image_size)
+    for key in ("regression", "regression_blind"):
+        study_rate = results["planners"][key]["summary"][tag]["collision_rate"]["mean"]
+        assert look["summary"]["all"][key]["collision_rate"] == pytest.approx(study_rate, abs=1e-12), key
+    for scene in look["scenes"]:
+        assert scene["largest_footprint_px"] >= 0.0 and scene["ground_truth_travel_m"] >= 0.0
+        assert all(h["footprint_px"] >= 0.0 and max(h["hit_rate"].values()) > 0 for h in scene["hits"])

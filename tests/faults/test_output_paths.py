@@ -96,10 +96,18 @@ def _closed_loop(tmp: Path):  # the world folder as the results folder
     return ["run", "--world", str(world), "--split", "cl", "--planners", "cv", "--out", str(world)], world
 
 
+def _footprint(tmp: Path):  # the study's own results.json as the look's JSON
+    study = tmp / "study"
+    (study / "world").mkdir(parents=True)
+    (study / "world" / "study_world.json").write_text("{}\n")
+    (study / "results.json").write_text('{"settings": {}}\n')
+    return [str(study), "--out", str(study / "results.json")], study / "results.json"
+
+
 ROWS: Dict[str, Row] = {
     "stats": _stats, "action-stats": _action_stats, "profile": _profile, "make-world": _make_world,
     "score": _score, "demo": _demo, "study": _study, "pretrain": _pretrain, "doctor": _doctor,
-    "closed-loop": _closed_loop,
+    "closed-loop": _closed_loop, "footprint": _footprint,
 }
 
 

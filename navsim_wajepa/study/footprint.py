@@ -1,0 +1,253 @@
+"""How large a person is in the model's cameras, and who the plans hit: the pedestrian look of docs/study.md.
+
+A study's held-out scenes of one situation (``pedestrian`` by default) are read again with the four model
+cameras of their current frame, so each camera's calibration is the log's own. Every pedestrian box of the
+current frame is projected into each camera. Its *footprint* is the area, in pixels at the study's image size,
+of the rectangle around its eight projected corners, clipped to the image.
+
+Per scene, :func:`pedestrian_look` gives two things:
+- the declared figures: the people near the ego's ground-truth path, their largest footprint and distance, and
+  each planner's collision rate and distance travelled;
+- the persons the planners' samples actually hit, with their footprint at the current frame.
+
+Nothing is trained or sampled again: the planners' predictions are their cells' ``cell.npz``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
+
+import numpy as np
+
+from ..devkit import SceneFilter, SensorConfig
+from ..devkit.scene_loading import OpenSceneLogs
+from ..devkit.training import scene_entries
+from ..eval import openloop
+from ..fileio import UsageError, atomic_write_text, check_output_file
+from ..vehicle import MODEL_CAMERA_ORDER
+from ..world.render import LIDAR_TO_EGO_TRANSLATION
+from ..world.situations import read_situations, situation_tags
+from .stage1 import TEST_SPLIT
+
+NEAR_PATH_M = 5.0  # a person "near the path": box centre within this distance of the ground-truth path (or the ego)
+MIN_DEPTH_M = 0.1  # a corner nearer than this to the camera plane (or behind it) puts the box out of that camera
+
+
+def box_corners(box: Sequence[float]) -> np.ndarray:
+    """The 8 corners ``[8, 3]`` of a box ``(x, y, z, length, width, height, heading)``, ``z`` its centre."""
+    x, y, z, length, width, height, heading = (float(v) for v in box)
+    c, s = np.cos(heading), np.sin(heading)
+    dx, dy, dz = np.meshgrid([-length / 2, length / 2], [-width / 2, width / 2], [-height / 2, height / 2], indexing="ij")
+    dx, dy, dz = dx.ravel(), dy.ravel(), dz.ravel()
+    return np.stack([x + dx * c - dy * s, y + dx * s + dy * c, z + dz], axis=1)
+
+
+def footprint_px(box_in_ego: Sequence[float], camera: Any, image_size: Tuple[int, int],
+                 lidar_to_ego: Sequence[float] = LIDAR_TO_EGO_TRANSLATION) -> float:
+    """Pixels a box covers in one camera at the model's ``image_size`` (H, W): the area of the rectangle around
+    its projected corners, clipped to the image; 0 when a corner is behind the camera (nearer than 0.1 m).
+
+    ``box_in_ego`` is in the ego frame (NAVSIM's annotation boxes); the camera is NAVSIM's ``Camera`` with its
+    image, ``sensor2lidar_rotation`` / ``_translation`` (camera to lidar) and ``intrinsics`` for that image. The
+    intrinsics are scaled from the image's size to ``image_size``, as the model's resize does."""
+    rotation = np.asarray(camera.sensor2lidar_rotation, dtype=np.float64)
+    translation = np.asarray(camera.sensor2lidar_translation, dtype=np.float64)
+    in_lidar = box_corners(box_in_ego) - np.asarray(lidar_to_ego, dtype=np.float64)
+    in_camera = (in_lidar - translation) @ rotation  # R^T (p - t), row-wise
+    if np.any(in_camera[:, 2] < MIN_DEPTH_M):
+        return 0.0
+    height, width = (int(v) for v in np.asarray(camera.image).shape[:2])
+    uv = (in_camera @ np.asarray(camera.intrinsics, dtype=np.float64).T)[:, :2] / in_camera[:, 2:3]
+    uv = uv * np.array([image_size[1] / width, image_size[0] / height])
+    low = np.clip(uv.min(axis=0), 0, [image_size[1], image_size[0]])
+    high = np.clip(uv.max(axis=0), 0, [image_size[1], image_size[0]])
+    return float(np.prod(np.maximum(high - low, 0.0)))
+
+
+def largest_footprint(box_in_ego: Sequence[float], cameras: Mapping[str, Any], image_size: Tuple[int, int]) -> float:
+    """The box's footprint in the camera where it is largest."""
+    return max(footprint_px(box_in_ego, camera, image_size) for camera in cameras.values())
+
+
+def _current_cameras(scene) -> Dict[str, Any]:
+    frame = scene.frames[scene.scene_metadata.num_history_frames - 1]
+    return {name: getattr(frame.cameras, name) for name in MODEL_CAMERA_ORDER}
+
+
+def _cells(out: Path, planner: str, seeds: Sequence[int]) -> List[Path]:
+    """The done cells of ``planner`` at every training seed; an error naming the first that is not done."""
+    cells = [out / "runs" / planner / f"seed_{seed}" for seed in seeds]
+    for cell in cells:
+        if not (cell / "cell.json").is_file() or not (cell / "cell.npz").is_file():
+            raise UsageError(f"{out}: the cell {planner}/{cell.name} is not done (no {cell / 'cell.json'} and "
+                             f"cell.npz); run the study with --planners {planner} first")
+    return cells
+
+
+def _predictions(cells: Sequence[Path]) -> np.ndarray:
+    """``[training seeds x sampling seeds, N, 8, 3]``: the cells' held-out predictions, stacked."""
+    arrays = []
+    for cell in cells:
+        with np.load(cell / "cell.npz", allow_pickle=False) as data:
+            arrays.append(np.asarray(data["predictions"], dtype=np.float64))
+    return np.concatenate(arrays)
+
+
+def _study_settings(out: Path) -> Dict[str, Any]:
+    results = out / "results.json"
+    if not (out / "world" / "study_world.json").is_file() or not results.is_file():
+        raise UsageError(f"{out}: not a study folder (expected world/study_world.json and results.json)")
+    return json.loads(results.read_text())["settings"]
+
+
+def _person_hits(scene, gt: np.ndarray, preds: Mapping[str, np.ndarray], cameras, image_size) -> List[Dict[str, Any]]:
+    """Every pedestrian track of the next 8 frames that some sample hits: where it is at the current frame,
+    its footprint there, and each planner's rate of hitting it."""
+    nh = scene.scene_metadata.num_history_frames
+    current = scene.frames[nh - 1].annotations
+    future = scene.frames[nh:nh + 8]
+    tracks = sorted({t for f in future for t, n in zip(f.annotations.track_tokens, f.annotations.names) if n == "pedestrian"})
+    hits = []
+    for track in tracks:
+        per_step = [openloop.boxes_to_current_frame(
+            np.asarray(f.annotations.boxes).reshape(-1, 7)[[j for j, t in enumerate(f.annotations.track_tokens) if t == track]],
+            pose) for f, pose in zip(future, gt)]
+        rates = {p: float(np.mean(openloop.collision_flags(samples, [per_step] * len(samples)))) for p, samples in preds.items()}
+        if max(rates.values()) == 0.0:
+            continue
+        entry: Dict[str, Any] = {"track": track, "hit_rate": rates, "position_m": None, "footprint_px": 0.0}
+        if track in current.track_tokens:
+            box = np.asarray(current.boxes)[list(current.track_tokens).index(track)]
+            entry.update(position_m=[round(float(box[0]), 2), round(float(box[1]), 2)],
+                         footprint_px=largest_footprint(box, cameras, image_size))
+        hits.append(entry)
+    return hits
+
+
+def pedestrian_look(out: Path, planners: Sequence[str] = ("regression", "regression_blind"), tag: str = "pedestrian",
+                    near_path_m: float = NEAR_PATH_M) -> Dict[str, Any]:
+    """The look, per held-out scene tagged ``tag`` of the study in ``out`` (see the module docstring)."""
+    out = Path(out)
+    if tag not in situation_tags():
+        raise UsageError(f"--tag {tag!r}: expected one of {', '.join(situation_tags())}")
+    settings = _study_settings(out)
+    cells = {p: _cells(out, p, settings["training_seeds"]) for p in planners}
+    image_size = tuple(int(v) for v in settings["image_size"])
+    root = out / "world"
+    scene_filter = SceneFilter(num_history_frames=4, num_future_frames=8, frame_interval=1)
+    poses = OpenSceneLogs.from_data_root(root, TEST_SPLIT, scene_filter=scene_filter, sensor_config=SensorConfig.build_no_sensors())
+    entries = scene_entries(poses)
+    tokens = [token for _, token, _ in entries]
+    tags = read_situations(root / "synthetic_world" / TEST_SPLIT / "situations.json", [(log, t) for log, t, _ in entries])
+    picked = [i for i, token in enumerate(tokens) if tags[token]["tag"] == tag]
+    if not picked:
+        raise UsageError(f"{out}: no held-out scene is tagged {tag!r}")
+    preds = {p: _predictions(cells[p])[:, picked] for p in planners}
+    if any(v.shape[1] != len(picked) for v in preds.values()):
+        raise UsageError(f"{out}: a cell's predictions do not cover the {len(tokens)} held-out scenes of world/")
+    current = scene_filter.num_history_frames - 1
+    cameras_only = SensorConfig(**{name: ([current] if name in MODEL_CAMERA_ORDER else False)
+                                   for name in SensorConfig.__dataclass_fields__ if name != "lidar_pc"}, lidar_pc=False)
+    with_cameras = OpenSceneLogs.from_data_root(root, TEST_SPLIT, scene_filter=scene_filter, sensor_config=cameras_only)
+    scenes = [with_cameras.get_scene_from_token(tokens[i]) for i in picked]
+    boxes, _ = openloop.scene_geometry(scenes, root, TEST_SPLIT)
+    rows = []
+    for k, scene in enumerate(scenes):
+        annotations = scene.frames[current].annotations
+        gt = np.asarray(scene.get_future_trajectory(8).poses, dtype=np.float64)
+        path = np.vstack([[0.0, 0.0], gt[:, :2]])
+        cameras = _current_cameras(scene)
+        people = [np.asarray(b) for b, n in zip(annotations.boxes, annotations.names)
+                  if n == "pedestrian" and np.min(np.hypot(*(path - np.asarray(b)[:2]).T)) <= near_path_m]
+        ped_boxes = [openloop.boxes_to_current_frame(
+            np.asarray(f.annotations.boxes).reshape(-1, 7)[[n == "pedestrian" for n in f.annotations.names]], pose)
+            for f, pose in zip(scene.frames[current + 1:current + 9], gt)]
+        row: Dict[str, Any] = {
+            "token": tokens[picked[k]], "log": scene.scene_metadata.log_name,
+            "responding_now": bool(tags[tokens[picked[k]]]["responding_now"]), "people_near_path": len(people),
+            "largest_footprint_px": max([largest_footprint(b, cameras, image_size) for b in people], default=0.0),
+            "nearest_m": min([float(np.hypot(b[0], b[1])) for b in people], default=None),
+            "ground_truth_travel_m": float(np.hypot(*gt[-1, :2])), "planners": {}}
+        for p, samples in preds.items():
+            s = samples[:, k]
+            row["planners"][p] = {
+                "collision_rate": float(np.mean(openloop.collision_flags(s, [boxes[k]] * len(s)))),
+                "pedestrian_collision_rate": float(np.mean(openloop.collision_flags(s, [ped_boxes] * len(s)))),
+                "travel_m": float(np.mean(np.hypot(s[:, -1, 0], s[:, -1, 1])))}
+        row["hits"] = _person_hits(scene, gt, {p: v[:, k] for p, v in preds.items()}, cameras, image_size)
+        rows.append(row)
+    return {"study": str(out), "tag": tag, "image_size": list(image_size), "near_path_m": near_path_m,
+            "planners": list(planners), "scenes": rows, "summary": look_summary(rows, planners)}
+
+
+def look_summary(rows: Sequence[Mapping[str, Any]], planners: Sequence[str]) -> Dict[str, Any]:
+    """Per phase (approach: the history does not show the response yet; responding) and over all scenes: the
+    mean travel and collision rate of each planner; and the declared reading: the median largest footprint of
+    the scenes where the first planner collides in at least half its samples."""
+    phases = {"all": list(rows), "approach": [r for r in rows if not r["responding_now"]],
+              "responding": [r for r in rows if r["responding_now"]]}
+    out: Dict[str, Any] = {}
+    for name, group in phases.items():
+        if not group:
+            continue
+        out[name] = {"scenes": len(group), "ground_truth_travel_m": float(np.mean([r["ground_truth_travel_m"] for r in group]))}
+        for p in planners:
+            out[name][p] = {m: float(np.mean([r["planners"][p][m] for r in group]))
+                            for m in ("travel_m", "collision_rate", "pedestrian_collision_rate")}
+    colliding = [r for r in rows if r["planners"][planners[0]]["collision_rate"] >= 0.5]
+    hit = [h["footprint_px"] for r in rows for h in r["hits"] if h["position_m"] is not None]
+    out["declared"] = {"planner": planners[0], "scenes_colliding_at_least_half": len(colliding),
+                       "median_largest_footprint_px": (float(np.median([r["largest_footprint_px"] for r in colliding]))
+                                                       if colliding else None)}
+    out["hit_persons"] = {"count": len(hit), "footprint_px_min": min(hit, default=None), "footprint_px_max": max(hit, default=None)}
+    return out
+
+
+def format_look(look: Mapping[str, Any]) -> str:
+    """The per-scene table and the summary, as markdown."""
+    planners = look["planners"]
+    head = ["log", "responding", "people near path", "largest px", "nearest m", "gt travel m"]
+    head += [f"{p} travel m" for p in planners] + [f"{p} collides" for p in planners] + ["persons hit (px at the current frame)"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in look["scenes"]:
+        hits = ", ".join(f"{h['footprint_px']:.1f}" for h in r["hits"]) or "-"
+        cells = [r["log"], str(r["responding_now"]), str(r["people_near_path"]), f"{r['largest_footprint_px']:.2f}",
+                 "-" if r["nearest_m"] is None else f"{r['nearest_m']:.1f}", f"{r['ground_truth_travel_m']:.1f}"]
+        cells += [f"{r['planners'][p]['travel_m']:.1f}" for p in planners]
+        cells += [f"{r['planners'][p]['collision_rate']:.3f}" for p in planners] + [hits]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", "```json", json.dumps(look["summary"], indent=1), "```"]
+    return "\n".join(lines)
+
+
+def footprint_cli(argv: Optional[List[str]] = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="wajepa footprint",
+        description="How many pixels the people of a study's held-out scenes of one situation take at the model's "
+                    "image size, and whom the planners' samples hit (docs/study.md, the pedestrian look). Reads the "
+                    "study folder only; trains and samples nothing.")
+    parser.add_argument("study", type=Path, help="a `wajepa study --out` folder with the planners' done cells")
+    parser.add_argument("--planners", default="regression,regression_blind",
+                        help="comma-separated planner keys (default: regression,regression_blind); the first is the "
+                             "one the declared reading names")
+    parser.add_argument("--tag", default="pedestrian", help="the situation tag of the scenes (default: pedestrian)")
+    parser.add_argument("--near-path", type=float, default=NEAR_PATH_M,
+                        help=f"metres from the ground-truth path within which a person counts (default {NEAR_PATH_M})")
+    parser.add_argument("--out", type=Path, help="also write the look as JSON here (atomically)")
+    parser.add_argument("--force", action="store_true", help="let --out replace an existing file that is not JSON")
+    args = parser.parse_args(argv)
+    planners = [p for p in args.planners.split(",") if p]
+    if not planners:
+        raise UsageError("--planners: expected at least one planner key")
+    if not args.near_path > 0:
+        raise UsageError(f"--near-path: expected a positive number of metres, got {args.near_path}")
+    if args.out is not None:
+        check_output_file(args.out, [args.study], kinds=("JSON",), force=args.force)
+    look = pedestrian_look(args.study, planners, args.tag, args.near_path)
+    if args.out is not None:
+        atomic_write_text(args.out, json.dumps(look, indent=1) + "\n")
+    print(format_look(look))
+    return 0
