@@ -197,3 +197,24 @@ def test_the_footprint_look_reads_each_planners_collision_rate_back_from_its_cel
     for scene in look["scenes"]:
         assert scene["largest_footprint_px"] >= 0.0 and scene["ground_truth_travel_m"] >= 0.0
         assert all(h["footprint_px"] >= 0.0 and max(h["hit_rate"].values()) > 0 for h in scene["hits"])
+
+
+def test_the_footprint_look_refuses_cells_of_another_world_naming_both_counts(quick_study, tmp_path):
+    from navsim_wajepa.fileio import UsageError
+    from navsim_wajepa.study.footprint import pedestrian_look
+
+    other = tmp_path / "study"
+    other.mkdir()
+    (other / "world").symlink_to(quick_study / "world")
+    (other / "results.json").write_text((quick_study / "results.json").read_text())
+    for key in ("regression", "regression_blind"):
+        for seed in StudySettings.quick().training_seeds:
+            cell = other / "runs" / key / f"seed_{seed}"
+            cell.mkdir(parents=True)
+            (cell / "cell.json").write_text((quick_study / "runs" / key / f"seed_{seed}" / "cell.json").read_text())
+            with np.load(quick_study / "runs" / key / f"seed_{seed}" / "cell.npz") as data:
+                np.savez(cell / "cell.npz", predictions=data["predictions"][:, :-1])  # one scene short
+    counts = json.loads((quick_study / "results.json").read_text())["world"]["test_scenes_per_group"]
+    tag = next(t for t in ("pedestrian", "red_light", "lead_vehicle", "turn", "free") if counts.get(t))
+    with pytest.raises(UsageError, match=rf"predictions of {counts['all'] - 1} scenes; world/ has {counts['all']}"):
+        pedestrian_look(other, ("regression", "regression_blind"), tag=tag)

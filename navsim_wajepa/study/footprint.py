@@ -145,9 +145,13 @@ def pedestrian_look(out: Path, planners: Sequence[str] = ("regression", "regress
     picked = [i for i, token in enumerate(tokens) if tags[token]["tag"] == tag]
     if not picked:
         raise UsageError(f"{out}: no held-out scene is tagged {tag!r}")
-    preds = {p: _predictions(cells[p])[:, picked] for p in planners}
-    if any(v.shape[1] != len(picked) for v in preds.values()):
-        raise UsageError(f"{out}: a cell's predictions do not cover the {len(tokens)} held-out scenes of world/")
+    preds = {}
+    for p in planners:
+        every = _predictions(cells[p])
+        if every.shape[1] != len(tokens):
+            raise UsageError(f"{out}: the cells of {p} hold predictions of {every.shape[1]} scenes; world/ has "
+                             f"{len(tokens)} held-out scenes (were they trained on another world?)")
+        preds[p] = every[:, picked]
     current = scene_filter.num_history_frames - 1
     cameras_only = SensorConfig(**{name: ([current] if name in MODEL_CAMERA_ORDER else False)
                                    for name in SensorConfig.__dataclass_fields__ if name != "lidar_pc"}, lidar_pc=False)
