@@ -3,7 +3,7 @@
 A study's held-out scenes of one situation (``pedestrian`` by default) are read again with the four model
 cameras of their current frame, so each camera's calibration is the log's own. Every pedestrian box of the
 current frame is projected into each camera. Its *footprint* is the area, in pixels at the study's image size,
-of the rectangle around its eight projected corners, clipped to the image.
+of the rectangle around what of the box lies in front of the camera, projected and clipped to the image.
 
 Per scene, :func:`pedestrian_look` gives two things:
 - the declared figures: the people near the ego's ground-truth path, their largest footprint and distance, and
@@ -28,36 +28,43 @@ from ..devkit.training import scene_entries
 from ..eval import openloop
 from ..fileio import UsageError, atomic_write_text, check_output_file
 from ..vehicle import MODEL_CAMERA_ORDER
-from ..world.render import LIDAR_TO_EGO_TRANSLATION
+from ..world.render import LIDAR_TO_EGO_TRANSLATION, box_corners
 from ..world.situations import read_situations, situation_tags
 from .stage1 import TEST_SPLIT
 
 NEAR_PATH_M = 5.0  # a person "near the path": box centre within this distance of the ground-truth path (or the ego)
-MIN_DEPTH_M = 0.1  # a corner nearer than this to the camera plane (or behind it) puts the box out of that camera
+NEAR_M = 0.1  # the camera's near plane: what of a box is nearer than this (or behind the camera) it does not see
+_EDGES = [(i, j) for i in range(8) for j in range(i + 1, 8) if bin(i ^ j).count("1") == 1]  # box_corners' 12 edges
 
 
-def box_corners(box: Sequence[float]) -> np.ndarray:
-    """The 8 corners ``[8, 3]`` of a box ``(x, y, z, length, width, height, heading)``, ``z`` its centre."""
-    x, y, z, length, width, height, heading = (float(v) for v in box)
-    c, s = np.cos(heading), np.sin(heading)
-    dx, dy, dz = np.meshgrid([-length / 2, length / 2], [-width / 2, width / 2], [-height / 2, height / 2], indexing="ij")
-    dx, dy, dz = dx.ravel(), dy.ravel(), dz.ravel()
-    return np.stack([x + dx * c - dy * s, y + dx * s + dy * c, z + dz], axis=1)
+def in_front(corners: np.ndarray, near: float = NEAR_M) -> np.ndarray:
+    """``[K, 3]``: the part of a box (its 8 camera-frame ``corners``, in ``box_corners``' order) at depth ``z >=
+    near``, as the points whose hull it is: the corners in front, and where the box's edges cross the near plane.
+    Empty when the whole box is behind it."""
+    depth = corners[:, 2]
+    points = [corners[depth >= near]]
+    for i, j in _EDGES:
+        if (depth[i] - near) * (depth[j] - near) < 0:
+            t = (near - depth[i]) / (depth[j] - depth[i])
+            points.append((corners[i] + t * (corners[j] - corners[i]))[None])
+    return np.concatenate(points)
 
 
 def footprint_px(box_in_ego: Sequence[float], camera: Any, image_size: Tuple[int, int],
                  lidar_to_ego: Sequence[float] = LIDAR_TO_EGO_TRANSLATION) -> float:
     """Pixels a box covers in one camera at the model's ``image_size`` (H, W): the area of the rectangle around
-    its projected corners, clipped to the image; 0 when a corner is behind the camera (nearer than 0.1 m).
+    the projection of its part in front of the camera (:func:`in_front`), clipped to the image; 0 when all of it is
+    behind the camera.
 
     ``box_in_ego`` is in the ego frame (NAVSIM's annotation boxes); the camera is NAVSIM's ``Camera`` with its
     image, ``sensor2lidar_rotation`` / ``_translation`` (camera to lidar) and ``intrinsics`` for that image. The
     intrinsics are scaled from the image's size to ``image_size``, as the model's resize does."""
     rotation = np.asarray(camera.sensor2lidar_rotation, dtype=np.float64)
     translation = np.asarray(camera.sensor2lidar_translation, dtype=np.float64)
-    in_lidar = box_corners(box_in_ego) - np.asarray(lidar_to_ego, dtype=np.float64)
-    in_camera = (in_lidar - translation) @ rotation  # R^T (p - t), row-wise
-    if np.any(in_camera[:, 2] < MIN_DEPTH_M):
+    box = np.asarray(box_in_ego, dtype=np.float64)
+    in_lidar = box_corners(box[None, :3], box[None, 3:6], box[None, 6])[0] - np.asarray(lidar_to_ego, dtype=np.float64)
+    in_camera = in_front((in_lidar - translation) @ rotation)  # R^T (p - t), row-wise
+    if not len(in_camera):
         return 0.0
     height, width = (int(v) for v in np.asarray(camera.image).shape[:2])
     uv = (in_camera @ np.asarray(camera.intrinsics, dtype=np.float64).T)[:, :2] / in_camera[:, 2:3]
@@ -103,6 +110,15 @@ def _study_settings(out: Path) -> Dict[str, Any]:
     return json.loads(results.read_text())["settings"]
 
 
+def _future_boxes(future, poses: np.ndarray, keep) -> List[np.ndarray]:
+    """Per future frame, its boxes for which ``keep(track_token, name)`` holds, moved into the current ego frame
+    (``poses``: the ground-truth ego poses of those frames, in it)."""
+    return [openloop.boxes_to_current_frame(
+        np.asarray(f.annotations.boxes).reshape(-1, 7)[[bool(keep(t, n)) for t, n in zip(f.annotations.track_tokens,
+                                                                                            f.annotations.names)]],
+        pose) for f, pose in zip(future, poses)]
+
+
 def _person_hits(scene, gt: np.ndarray, preds: Mapping[str, np.ndarray], cameras, image_size) -> List[Dict[str, Any]]:
     """Every pedestrian track of the next 8 frames that some sample hits: where it is at the current frame,
     its footprint there, and each planner's rate of hitting it."""
@@ -112,9 +128,7 @@ def _person_hits(scene, gt: np.ndarray, preds: Mapping[str, np.ndarray], cameras
     tracks = sorted({t for f in future for t, n in zip(f.annotations.track_tokens, f.annotations.names) if n == "pedestrian"})
     hits = []
     for track in tracks:
-        per_step = [openloop.boxes_to_current_frame(
-            np.asarray(f.annotations.boxes).reshape(-1, 7)[[j for j, t in enumerate(f.annotations.track_tokens) if t == track]],
-            pose) for f, pose in zip(future, gt)]
+        per_step = _future_boxes(future, gt, lambda t, _name, track=track: t == track)
         rates = {p: float(np.mean(openloop.collision_flags(samples, [per_step] * len(samples)))) for p, samples in preds.items()}
         if max(rates.values()) == 0.0:
             continue
@@ -166,9 +180,7 @@ def pedestrian_look(out: Path, planners: Sequence[str] = ("regression", "regress
         cameras = _current_cameras(scene)
         people = [np.asarray(b) for b, n in zip(annotations.boxes, annotations.names)
                   if n == "pedestrian" and np.min(np.hypot(*(path - np.asarray(b)[:2]).T)) <= near_path_m]
-        ped_boxes = [openloop.boxes_to_current_frame(
-            np.asarray(f.annotations.boxes).reshape(-1, 7)[[n == "pedestrian" for n in f.annotations.names]], pose)
-            for f, pose in zip(scene.frames[current + 1:current + 9], gt)]
+        ped_boxes = _future_boxes(scene.frames[current + 1:current + 9], gt, lambda _track, name: name == "pedestrian")
         row: Dict[str, Any] = {
             "token": tokens[picked[k]], "log": scene.scene_metadata.log_name,
             "responding_now": bool(tags[tokens[picked[k]]]["responding_now"]), "people_near_path": len(people),

@@ -248,6 +248,18 @@ _FACE_NORMALS = np.array([[1.0, 0, 0], [-1.0, 0, 0], [0, 1.0, 0], [0, -1.0, 0], 
 _SUN = np.array([0.45, 0.25, 0.86]) / np.linalg.norm([0.45, 0.25, 0.86])
 
 
+def box_corners(centre: np.ndarray, size: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """(N, 8, 3) corners of boxes with centre (N, 3) (z = centre height), size (N, 3) = l, w, h and yaw (N,).
+    Corner ``4 * ix + 2 * iy + iz`` is at the low (0) or high (1) end of each axis, so two corners share an edge
+    exactly when their indices differ in one bit."""
+    centre, size, yaw = np.asarray(centre, float), np.asarray(size, float), np.asarray(yaw, float)
+    local = _UNIT_CORNERS[None] * size[:, None, :]
+    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    x = local[..., 0] * c - local[..., 1] * s
+    y = local[..., 0] * s + local[..., 1] * c
+    return np.stack([x, y, local[..., 2]], axis=-1) + centre[:, None, :]
+
+
 @dataclass
 class BoxSet:
     """Boxes in world coordinates: centre (N, 3) (z = centre height), size (N, 3) = l, w, h,
@@ -285,11 +297,7 @@ class BoxSet:
 
     def corners(self) -> np.ndarray:
         """(N, 8, 3) world corners."""
-        local = _UNIT_CORNERS[None] * self.size[:, None, :]
-        c, s = np.cos(self.yaw)[:, None], np.sin(self.yaw)[:, None]
-        x = local[..., 0] * c - local[..., 1] * s
-        y = local[..., 0] * s + local[..., 1] * c
-        return np.stack([x, y, local[..., 2]], axis=-1) + self.centre[:, None, :]
+        return box_corners(self.centre, self.size, self.yaw)
 
     def face_colours(self) -> np.ndarray:
         """(N, 5, 3) float shaded colour per face."""
