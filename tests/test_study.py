@@ -195,8 +195,11 @@ def test_the_footprint_look_reads_each_planners_collision_rate_back_from_its_cel
         study_rate = results["planners"][key]["summary"][tag]["collision_rate"]["mean"]
         assert look["summary"]["all"][key]["collision_rate"] == pytest.approx(study_rate, abs=1e-12), key
     for scene in look["scenes"]:
-        assert scene["largest_footprint_px"] >= 0.0 and scene["ground_truth_travel_m"] >= 0.0
-        assert all(h["footprint_px"] >= 0.0 and max(h["hit_rate"].values()) > 0 for h in scene["hits"])
+        for key in ("regression", "regression_blind"):
+            rates = scene["planners"][key]
+            # a sample that hits one person hits a pedestrian, and a pedestrian is something
+            assert max([h["hit_rate"][key] for h in scene["hits"]], default=0.0) <= rates["pedestrian_collision_rate"]
+            assert rates["pedestrian_collision_rate"] <= rates["collision_rate"]
 
 
 def test_the_footprint_look_refuses_cells_of_another_world_naming_both_counts(quick_study, tmp_path):

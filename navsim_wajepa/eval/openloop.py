@@ -19,7 +19,7 @@ NAVSIM scores.
 
 from __future__ import annotations
 
-from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import shapely
@@ -295,6 +295,22 @@ def evaluate_open_loop(
 # --------------------------------------------------------------------------------------
 
 
+def future_boxes(scene: Any, keep: Optional[Callable[[str, str], bool]] = None, steps: int = 8) -> BoxesPerStep:
+    """The other objects' boxes at each of the ``steps`` future frames of a NAVSIM ``Scene``, in the current ego
+    frame (moved there with the logged ego trajectory); with ``keep``, only the boxes for which
+    ``keep(track_token, name)`` holds."""
+    nh = scene.scene_metadata.num_history_frames
+    poses = np.asarray(scene.get_future_trajectory(steps).poses)  # frames nh .. nh+steps-1 in the current frame
+    out = []
+    for frame, pose_in_current in zip(scene.frames[nh:nh + steps], poses):
+        frame_boxes = np.asarray(frame.annotations.boxes, dtype=np.float64).reshape(-1, 7)
+        if keep is not None:
+            annotations = frame.annotations
+            frame_boxes = frame_boxes[[bool(keep(t, n)) for t, n in zip(annotations.track_tokens, annotations.names)]]
+        out.append(boxes_to_current_frame(frame_boxes, pose_in_current))
+    return out
+
+
 def scene_geometry(scenes: Sequence[Any], world_root: Any, split: str) -> Tuple[List[BoxesPerStep], List[BaseGeometry]]:
     """Per scene (NAVSIM ``Scene`` objects of a synthetic world, 8 or more future frames; a reader
     without sensors is enough): the other objects' boxes at each of the 8 future steps in the current
@@ -306,9 +322,7 @@ def scene_geometry(scenes: Sequence[Any], world_root: Any, split: str) -> Tuple[
     for scene in scenes:
         nh = scene.scene_metadata.num_history_frames
         current = scene.frames[nh - 1].ego_status.ego_pose
-        future = np.asarray(scene.get_future_trajectory(8).poses)  # frames nh .. nh+7 in the current frame
-        boxes.append([boxes_to_current_frame(np.asarray(frame.annotations.boxes), pose_in_current)
-                      for frame, pose_in_current in zip(scene.frames[nh:nh + 8], future)])
+        boxes.append(future_boxes(scene))
         log_name = scene.scene_metadata.log_name
         if log_name not in drivable:
             drivable[log_name] = load_world_geometry(world_root, split, log_name)["drivable_area"]

@@ -2,8 +2,10 @@
 
 A study's held-out scenes of one situation (``pedestrian`` by default) are read again with the four model
 cameras of their current frame, so each camera's calibration is the log's own. Every pedestrian box of the
-current frame is projected into each camera. Its *footprint* is the area, in pixels at the study's image size,
-of the rectangle around what of the box lies in front of the camera, projected and clipped to the image.
+current frame is projected into each camera. Its *footprint* is the area, in pixels of the image the model sees
+(the camera image cropped to the study's aspect and resized to its image size, as ``data.cameras`` does), of the
+rectangle around what of the box lies in front of the camera, projected and clipped to that image. The boxes are
+in the ego frame, as the synthetic world writes them.
 
 Per scene, :func:`pedestrian_look` gives two things:
 - the declared figures: the people near the ego's ground-truth path, their largest footprint and distance, and
@@ -21,8 +23,10 @@ from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
+import shapely
 
-from ..devkit import SceneFilter, SensorConfig
+from ..data.cameras import aspect_crop_box
+from ..devkit import CAMERA_FIELD_NAMES, SensorConfig
 from ..devkit.scene_loading import OpenSceneLogs
 from ..devkit.training import scene_entries
 from ..eval import openloop
@@ -30,7 +34,8 @@ from ..fileio import UsageError, atomic_write_text, check_output_file
 from ..vehicle import MODEL_CAMERA_ORDER
 from ..world.render import LIDAR_TO_EGO_TRANSLATION, box_corners
 from ..world.situations import read_situations, situation_tags
-from .stage1 import TEST_SPLIT
+from .protocol import PLANNER_KEYS
+from .stage1 import TEST_SPLIT, study_scene_filter
 
 NEAR_PATH_M = 5.0  # a person "near the path": box centre within this distance of the ground-truth path (or the ego)
 NEAR_M = 0.1  # the camera's near plane: what of a box is nearer than this (or behind the camera) it does not see
@@ -53,12 +58,13 @@ def in_front(corners: np.ndarray, near: float = NEAR_M) -> np.ndarray:
 def footprint_px(box_in_ego: Sequence[float], camera: Any, image_size: Tuple[int, int],
                  lidar_to_ego: Sequence[float] = LIDAR_TO_EGO_TRANSLATION) -> float:
     """Pixels a box covers in one camera at the model's ``image_size`` (H, W): the area of the rectangle around
-    the projection of its part in front of the camera (:func:`in_front`), clipped to the image; 0 when all of it is
-    behind the camera.
+    the projection of its part in front of the camera (:func:`in_front`), clipped to the image the model sees; 0
+    when all of it is behind the camera.
 
-    ``box_in_ego`` is in the ego frame (NAVSIM's annotation boxes); the camera is NAVSIM's ``Camera`` with its
-    image, ``sensor2lidar_rotation`` / ``_translation`` (camera to lidar) and ``intrinsics`` for that image. The
-    intrinsics are scaled from the image's size to ``image_size``, as the model's resize does."""
+    ``box_in_ego`` is in the ego frame, as the synthetic world's annotation boxes are; the camera is NAVSIM's
+    ``Camera`` with its image, ``sensor2lidar_rotation`` / ``_translation`` (camera to lidar) and ``intrinsics``
+    for that image. The image points are mapped as the model's input is made: the centred crop to the aspect of
+    ``image_size`` (``data.cameras.aspect_crop_box``), then the resize to it."""
     rotation = np.asarray(camera.sensor2lidar_rotation, dtype=np.float64)
     translation = np.asarray(camera.sensor2lidar_translation, dtype=np.float64)
     box = np.asarray(box_in_ego, dtype=np.float64)
@@ -67,8 +73,9 @@ def footprint_px(box_in_ego: Sequence[float], camera: Any, image_size: Tuple[int
     if not len(in_camera):
         return 0.0
     height, width = (int(v) for v in np.asarray(camera.image).shape[:2])
+    top, left, bottom, right = aspect_crop_box(height, width, int(image_size[0]), int(image_size[1]))
     uv = (in_camera @ np.asarray(camera.intrinsics, dtype=np.float64).T)[:, :2] / in_camera[:, 2:3]
-    uv = uv * np.array([image_size[1] / width, image_size[0] / height])
+    uv = (uv - [left, top]) * np.array([image_size[1] / (right - left), image_size[0] / (bottom - top)])
     low = np.clip(uv.min(axis=0), 0, [image_size[1], image_size[0]])
     high = np.clip(uv.max(axis=0), 0, [image_size[1], image_size[0]])
     return float(np.prod(np.maximum(high - low, 0.0)))
@@ -80,8 +87,21 @@ def largest_footprint(box_in_ego: Sequence[float], cameras: Mapping[str, Any], i
 
 
 def _current_cameras(scene) -> Dict[str, Any]:
+    """The model cameras of the scene's current frame; an error naming the scene and camera without an image."""
     frame = scene.frames[scene.scene_metadata.num_history_frames - 1]
-    return {name: getattr(frame.cameras, name) for name in MODEL_CAMERA_ORDER}
+    cameras = {name: getattr(frame.cameras, name) for name in MODEL_CAMERA_ORDER}
+    for name, camera in cameras.items():
+        if getattr(camera, "image", None) is None:
+            raise UsageError(f"scene {scene.scene_metadata.initial_token} of log {scene.scene_metadata.log_name}: "
+                             f"camera {name} has no image at the current frame (is its sensor blob missing?)")
+    return cameras
+
+
+def distance_to_path(points: np.ndarray, path: np.ndarray) -> np.ndarray:
+    """Metres from each ``points`` ``[K, 2]`` to the polyline ``path`` ``[P, 2]`` (its segments, not only its
+    vertices)."""
+    line = shapely.LineString(path) if len(path) > 1 else shapely.Point(path[0])
+    return np.asarray(shapely.distance(line, shapely.points(np.asarray(points, dtype=np.float64).reshape(-1, 2))))
 
 
 def _cells(out: Path, planner: str, seeds: Sequence[int]) -> List[Path]:
@@ -104,22 +124,25 @@ def _predictions(cells: Sequence[Path]) -> np.ndarray:
 
 
 def _study_settings(out: Path) -> Dict[str, Any]:
+    """The study's settings from its ``results.json``, with the two the look reads checked."""
     results = out / "results.json"
     if not (out / "world" / "study_world.json").is_file() or not results.is_file():
         raise UsageError(f"{out}: not a study folder (expected world/study_world.json and results.json)")
-    return json.loads(results.read_text())["settings"]
+    try:
+        settings = json.loads(results.read_text()).get("settings")
+    except (ValueError, AttributeError) as error:
+        raise UsageError(f"{results}: expected the JSON object `wajepa study` writes ({error})") from error
+    if not isinstance(settings, dict):
+        raise UsageError(f"{results}: expected a 'settings' object, got {type(settings).__name__}")
+    seeds, size = settings.get("training_seeds"), settings.get("image_size")
+    if not isinstance(seeds, list) or not seeds or not all(isinstance(v, int) for v in seeds):
+        raise UsageError(f"{results}: settings.training_seeds: expected a list of integers, got {seeds!r}")
+    if not isinstance(size, list) or len(size) != 2 or not all(isinstance(v, int) and v > 0 for v in size):
+        raise UsageError(f"{results}: settings.image_size: expected [height, width] in pixels, got {size!r}")
+    return settings
 
 
-def _future_boxes(future, poses: np.ndarray, keep) -> List[np.ndarray]:
-    """Per future frame, its boxes for which ``keep(track_token, name)`` holds, moved into the current ego frame
-    (``poses``: the ground-truth ego poses of those frames, in it)."""
-    return [openloop.boxes_to_current_frame(
-        np.asarray(f.annotations.boxes).reshape(-1, 7)[[bool(keep(t, n)) for t, n in zip(f.annotations.track_tokens,
-                                                                                            f.annotations.names)]],
-        pose) for f, pose in zip(future, poses)]
-
-
-def _person_hits(scene, gt: np.ndarray, preds: Mapping[str, np.ndarray], cameras, image_size) -> List[Dict[str, Any]]:
+def _person_hits(scene, preds: Mapping[str, np.ndarray], cameras, image_size) -> List[Dict[str, Any]]:
     """Every pedestrian track of the next 8 frames that some sample hits: where it is at the current frame,
     its footprint there, and each planner's rate of hitting it."""
     nh = scene.scene_metadata.num_history_frames
@@ -128,7 +151,7 @@ def _person_hits(scene, gt: np.ndarray, preds: Mapping[str, np.ndarray], cameras
     tracks = sorted({t for f in future for t, n in zip(f.annotations.track_tokens, f.annotations.names) if n == "pedestrian"})
     hits = []
     for track in tracks:
-        per_step = _future_boxes(future, gt, lambda t, _name, track=track: t == track)
+        per_step = openloop.future_boxes(scene, lambda t, _name, track=track: t == track)
         rates = {p: float(np.mean(openloop.collision_flags(samples, [per_step] * len(samples)))) for p, samples in preds.items()}
         if max(rates.values()) == 0.0:
             continue
@@ -147,11 +170,14 @@ def pedestrian_look(out: Path, planners: Sequence[str] = ("regression", "regress
     out = Path(out)
     if tag not in situation_tags():
         raise UsageError(f"--tag {tag!r}: expected one of {', '.join(situation_tags())}")
+    unknown = [p for p in planners if p not in PLANNER_KEYS]
+    if unknown:
+        raise UsageError(f"--planners: unknown planner {unknown[0]!r}; expected keys of {', '.join(PLANNER_KEYS)}")
     settings = _study_settings(out)
     cells = {p: _cells(out, p, settings["training_seeds"]) for p in planners}
     image_size = tuple(int(v) for v in settings["image_size"])
     root = out / "world"
-    scene_filter = SceneFilter(num_history_frames=4, num_future_frames=8, frame_interval=1)
+    scene_filter = study_scene_filter()
     poses = OpenSceneLogs.from_data_root(root, TEST_SPLIT, scene_filter=scene_filter, sensor_config=SensorConfig.build_no_sensors())
     entries = scene_entries(poses)
     tokens = [token for _, token, _ in entries]
@@ -168,7 +194,7 @@ def pedestrian_look(out: Path, planners: Sequence[str] = ("regression", "regress
         preds[p] = every[:, picked]
     current = scene_filter.num_history_frames - 1
     cameras_only = SensorConfig(**{name: ([current] if name in MODEL_CAMERA_ORDER else False)
-                                   for name in SensorConfig.__dataclass_fields__ if name != "lidar_pc"}, lidar_pc=False)
+                                   for name in CAMERA_FIELD_NAMES}, lidar_pc=False)
     with_cameras = OpenSceneLogs.from_data_root(root, TEST_SPLIT, scene_filter=scene_filter, sensor_config=cameras_only)
     scenes = [with_cameras.get_scene_from_token(tokens[i]) for i in picked]
     boxes, _ = openloop.scene_geometry(scenes, root, TEST_SPLIT)
@@ -178,9 +204,10 @@ def pedestrian_look(out: Path, planners: Sequence[str] = ("regression", "regress
         gt = np.asarray(scene.get_future_trajectory(8).poses, dtype=np.float64)
         path = np.vstack([[0.0, 0.0], gt[:, :2]])
         cameras = _current_cameras(scene)
-        people = [np.asarray(b) for b, n in zip(annotations.boxes, annotations.names)
-                  if n == "pedestrian" and np.min(np.hypot(*(path - np.asarray(b)[:2]).T)) <= near_path_m]
-        ped_boxes = _future_boxes(scene.frames[current + 1:current + 9], gt, lambda _track, name: name == "pedestrian")
+        pedestrians = [np.asarray(b, dtype=np.float64) for b, n in zip(annotations.boxes, annotations.names) if n == "pedestrian"]
+        near = distance_to_path(np.array([b[:2] for b in pedestrians]).reshape(-1, 2), path) <= near_path_m
+        people = [b for b, is_near in zip(pedestrians, near) if is_near]
+        ped_boxes = openloop.future_boxes(scene, lambda _track, name: name == "pedestrian")
         row: Dict[str, Any] = {
             "token": tokens[picked[k]], "log": scene.scene_metadata.log_name,
             "responding_now": bool(tags[tokens[picked[k]]]["responding_now"]), "people_near_path": len(people),
@@ -193,7 +220,7 @@ def pedestrian_look(out: Path, planners: Sequence[str] = ("regression", "regress
                 "collision_rate": float(np.mean(openloop.collision_flags(s, [boxes[k]] * len(s)))),
                 "pedestrian_collision_rate": float(np.mean(openloop.collision_flags(s, [ped_boxes] * len(s)))),
                 "travel_m": float(np.mean(np.hypot(s[:, -1, 0], s[:, -1, 1])))}
-        row["hits"] = _person_hits(scene, gt, {p: v[:, k] for p, v in preds.items()}, cameras, image_size)
+        row["hits"] = _person_hits(scene, {p: v[:, k] for p, v in preds.items()}, cameras, image_size)
         rows.append(row)
     return {"study": str(out), "tag": tag, "image_size": list(image_size), "near_path_m": near_path_m,
             "planners": list(planners), "scenes": rows, "summary": look_summary(rows, planners)}
@@ -229,7 +256,7 @@ def format_look(look: Mapping[str, Any]) -> str:
     head += [f"{p} travel m" for p in planners] + [f"{p} collides" for p in planners] + ["persons hit (px at the current frame)"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in look["scenes"]:
-        hits = ", ".join(f"{h['footprint_px']:.1f}" for h in r["hits"]) or "-"
+        hits = ", ".join("-" if h["position_m"] is None else f"{h['footprint_px']:.1f}" for h in r["hits"]) or "-"
         cells = [r["log"], str(r["responding_now"]), str(r["people_near_path"]), f"{r['largest_footprint_px']:.2f}",
                  "-" if r["nearest_m"] is None else f"{r['nearest_m']:.1f}", f"{r['ground_truth_travel_m']:.1f}"]
         cells += [f"{r['planners'][p]['travel_m']:.1f}" for p in planners]

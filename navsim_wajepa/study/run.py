@@ -37,7 +37,7 @@ from tqdm.auto import tqdm
 from ..agent.agent import WAJEPAAgent
 from ..agent.config import WAJEPAAgentConfig
 from ..agent.normalization import compute_action_stats
-from ..devkit import SceneFilter, SensorConfig, TrajectorySampling
+from ..devkit import SensorConfig, TrajectorySampling
 from ..devkit.scene_loading import OpenSceneLogs
 from ..devkit.training import SceneFeatureDataset, scene_entries, train_agent
 from ..eval import openloop
@@ -52,7 +52,7 @@ from .metrics import goal_checks, group_masks, group_values, over_training_seeds
 from .probe import probe_features, probe_goal, probe_summary
 from .protocol import PLANNER_KEYS, SETTINGS_NOT_READ, Planner, StudySettings, planner
 from .resume import ResumePoint
-from .stage1 import TEST_SPLIT, TRAIN_SPLIT, run_stage1, stage1_name
+from .stage1 import TEST_SPLIT, TRAIN_SPLIT, run_stage1, stage1_name, study_scene_filter
 
 SAMPLING = TrajectorySampling(time_horizon=4, interval_length=0.5)
 
@@ -114,7 +114,7 @@ class StudyData:
 
     @staticmethod
     def load(root: Path, settings: StudySettings, builder_agent: WAJEPAAgent, progress: bool = True) -> StudyData:
-        scene_filter = SceneFilter(num_history_frames=4, num_future_frames=8, frame_interval=1)
+        scene_filter = study_scene_filter()
         sets, tags, entries = {}, {}, {}
         for split in (TRAIN_SPLIT, TEST_SPLIT):
             logs = OpenSceneLogs.from_data_root(root, split, scene_filter=scene_filter)

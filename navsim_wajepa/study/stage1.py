@@ -10,6 +10,7 @@ from typing import Any, Dict, List, Optional
 import numpy as np
 import torch
 
+from ..devkit import SceneFilter
 from ..train.pretrain import compose_config, run_pretrain
 from .cells import RESUME
 from .curves import LossRecorder, Stage1CurveRecorder
@@ -17,6 +18,11 @@ from .protocol import StudySettings, recipe_pins
 from .resume import ResumePoint
 
 TRAIN_SPLIT, TEST_SPLIT = "study_train", "study_test"
+
+
+def study_scene_filter() -> SceneFilter:
+    """The study's scene windows: 4 history frames (the current one last) and 8 future frames, every frame."""
+    return SceneFilter(num_history_frames=4, num_future_frames=8, frame_interval=1)
 
 
 def stage1_resume_every(stage1_steps: int) -> int:

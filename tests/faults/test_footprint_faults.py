@@ -28,6 +28,7 @@ ROWS = [
     (["--near-path", "0"], "--near-path: expected a positive number"),
     (["--planners", ","], "--planners: expected at least one"),
     (["--planners", "regression"], "the cell regression/seed_0 is not done"),
+    (["--planners", "regresion"], "--planners: unknown planner 'regresion'"),
 ]
 
 
@@ -44,6 +45,17 @@ def test_a_folder_that_is_not_a_study_is_named(tmp_path, run_wajepa):
     assert code == 2 and str(tmp_path) in err and "not a study folder" in err and "Traceback" not in err
 
 
+@pytest.mark.parametrize("results, named", [
+    ("{not json", "expected the JSON object"),
+    ('{"settings": {"image_size": [32, 64]}}', "settings.training_seeds: expected a list of integers"),
+    ('{"settings": {"training_seeds": [0], "image_size": [32]}}', "settings.image_size: expected [height, width]"),
+])
+def test_a_results_file_without_the_settings_the_look_reads_is_named(study, results, named, run_wajepa):
+    (study / "results.json").write_text(results)
+    code, _, err = run_wajepa("footprint", study)
+    assert code == 2 and named in err and "results.json" in err and "Traceback" not in err, err
+
+
 def test_out_naming_a_file_of_the_study_is_refused(study, run_wajepa):
     before = snapshot([study])
     code, _, err = run_wajepa("footprint", study, "--out", study / "results.json")
@@ -54,11 +66,14 @@ def test_out_naming_a_file_of_the_study_is_refused(study, run_wajepa):
 def test_an_interrupted_look_leaves_an_earlier_out_as_it_was(study, tmp_path, monkeypatch):
     earlier = tmp_path / "look.json"
     earlier.write_text('{"an": "earlier look"}\n')
+    look = {"planners": ["regression"], "scenes": [], "summary": {}}
+    monkeypatch.setattr(footprint, "pedestrian_look", lambda *args, **kwargs: look)
 
-    def interrupted(*args, **kwargs):
+    def interrupted(*args, **kwargs):  # the new JSON is written in full beside --out; stopped before it replaces it
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(footprint, "pedestrian_look", interrupted)
+    monkeypatch.setattr("navsim_wajepa.fileio.os.chmod", interrupted)
     with pytest.raises(KeyboardInterrupt):
         footprint.footprint_cli([str(study), "--out", str(earlier)])
     assert earlier.read_text() == '{"an": "earlier look"}\n'
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["look.json", "study"]  # no half-written file left beside it
