@@ -32,19 +32,18 @@ from ..devkit.training import scene_entries
 from ..eval import openloop
 from ..fileio import UsageError, atomic_write_text, check_output_file
 from ..vehicle import MODEL_CAMERA_ORDER
-from ..world.render import LIDAR_TO_EGO_TRANSLATION, box_corners
+from ..world.render import LIDAR_TO_EGO_TRANSLATION, NEAR_PLANE_M, box_corners
 from ..world.situations import read_situations, situation_tags
 from .protocol import PLANNER_KEYS
 from .stage1 import TEST_SPLIT, study_scene_filter
 
 NEAR_PATH_M = 5.0  # a person "near the path": box centre within this distance of the ground-truth path (or the ego)
-NEAR_M = 0.1  # the camera's near plane: what of a box is nearer than this (or behind the camera) it does not see
 _EDGES = [(i, j) for i in range(8) for j in range(i + 1, 8) if bin(i ^ j).count("1") == 1]  # box_corners' 12 edges
 
 
-def in_front(corners: np.ndarray, near: float = NEAR_M) -> np.ndarray:
+def in_front(corners: np.ndarray, near: float = NEAR_PLANE_M) -> np.ndarray:
     """``[K, 3]``: the part of a box (its 8 camera-frame ``corners``, in ``box_corners``' order) at depth ``z >=
-    near``, as the points whose hull it is: the corners in front, and where the box's edges cross the near plane.
+    near`` (by default the renderer's near plane, so the part the world draws), as the points whose hull it is: the corners in front, and where the box's edges cross the near plane.
     Empty when the whole box is behind it."""
     depth = corners[:, 2]
     points = [corners[depth >= near]]

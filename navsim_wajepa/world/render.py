@@ -315,6 +315,9 @@ class BoxSet:
         return np.clip(colour, 0, 255)
 
 
+NEAR_PLANE_M = 0.1  # the cameras' near plane: what of a box is nearer than this (or behind the camera) is not drawn
+
+
 def _clip_near(poly: np.ndarray, near: float) -> np.ndarray:
     """Sutherland-Hodgman clip of a camera-frame polygon (K, 3) against z >= near."""
     out = []
@@ -442,7 +445,7 @@ class WorldRenderer:
     def _draw_boxes(img: np.ndarray, spec: CameraSpec, boxes: BoxSet, corners: np.ndarray, face_colours: np.ndarray) -> np.ndarray:
         if len(boxes.yaw) == 0:
             return img
-        near = 0.1
+        near = NEAR_PLANE_M
         rot, t = spec.cam_to_ego_rotation, spec.cam_to_ego_translation
         cam = (corners - t) @ rot  # (N, 8, 3): R^T (p - t) for each corner
         z = cam[..., 2]
