@@ -11,6 +11,7 @@ check is a problem (for CI and cluster preflight scripts).
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import os
 import platform
@@ -52,10 +53,31 @@ def package_checks() -> List[Dict[str, str]]:
         checks.append(_check(name, OK if where else MISSING,
                              f"{version or 'version unknown'} at {where}" if where else "not installed"))
     for name in ("numpy", "pytorch_lightning", "hydra-core", "omegaconf", "transformers"):
-        version = _module_version(name)
-        checks.append(_check(name, OK if version else MISSING, version or "not installed"))
+        checks.append(_library_check(name, IMPORTED_AS.get(name)))
     checks.append(_simplejpeg_check())
     return checks
+
+
+# the libraries whose import the doctor tries (transformers is only looked up: its import takes seconds), by module
+IMPORTED_AS = {"numpy": "numpy", "pytorch_lightning": "pytorch_lightning", "hydra-core": "hydra", "omegaconf": "omegaconf"}
+
+
+def _library_check(distribution: str, module: Optional[str]) -> Dict[str, str]:
+    """A library's version; with ``module``, also whether it imports: an installed library that fails to
+    (hydra-core 1.2 on Python 3.11, say) is a problem, named with its error and the fix where one is known."""
+    from .devkit import known_fix
+
+    version = _module_version(distribution)
+    if not version:
+        return _check(distribution, MISSING, "not installed")
+    if module is not None:
+        try:
+            importlib.import_module(module)
+        except Exception as error:  # noqa: BLE001 - any failure of the import is what this check reports
+            fix = known_fix(error)
+            return _check(distribution, PROBLEM, f"{version}, but import {module} fails ({type(error).__name__}: "
+                                                 f"{error})" + (f": {fix}" if fix else ""))
+    return _check(distribution, OK, version)
 
 
 def _simplejpeg_check() -> Dict[str, str]:

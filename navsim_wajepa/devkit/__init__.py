@@ -40,6 +40,8 @@ __all__ = [
     "HAVE_NAVSIM",
     "DEVKIT_STATUS",
     "DEVKIT_HALF_INSTALLED",
+    "KNOWN_FIXES",
+    "known_fix",
     "package_path",
     "navsim_agent_config_dir",
     "NAVSIM_VERSION",
@@ -170,6 +172,23 @@ def navsim_agent_config_dir() -> Optional[Path]:
     return folder if folder is not None and (folder / "agent").is_dir() else None
 
 
+# Import errors of a NAVSIM environment on a newer Python than NAVSIM's pins (3.9), each with its fix: a fragment of
+# the error's text, and what to do. ``_devkit_status`` and ``wajepa doctor`` add the fix to the error they print.
+KNOWN_FIXES = (
+    ("No module named 'pkg_resources'",
+     "setuptools 81 and newer have no pkg_resources, which NAVSIM's pytorch-lightning 2.2 imports: "
+     "pip install 'setuptools<81' (or a newer pytorch-lightning)"),
+    ("mutable default <class 'hydra.conf.",
+     "hydra-core 1.2 (NAVSIM's pin) does not import on Python 3.11 and newer: pip install 'hydra-core>=1.3'"),
+)
+
+
+def known_fix(error: object) -> Optional[str]:
+    """The fix (``KNOWN_FIXES``) for an import error whose text is ``str(error)``; None for any other error."""
+    text = str(error)
+    return next((fix for fragment, fix in KNOWN_FIXES if fragment in text), None)
+
+
 def _devkit_status() -> str:
     """One line: which devkit classes are in use, and why."""
     if HAVE_NAVSIM:
@@ -178,9 +197,11 @@ def _devkit_status() -> str:
         return "stand-ins: NAVSIM_WAJEPA_FORCE_STANDINS is set (the devkit, if installed, is not imported)"
     if package_path("navsim") is None:
         return f"stand-ins: the NAVSIM devkit is not installed ({_IMPORT_ERROR})"
+    fix = known_fix(_IMPORT_ERROR)
     return (f"stand-ins: the navsim package at {package_path('navsim')} failed to import "
-            f"({type(_IMPORT_ERROR).__name__}: {_IMPORT_ERROR}): a half-installed devkit (install nuplan-devkit and "
-            f"NAVSIM's requirements), or PyPI's unrelated 'navsim'")
+            f"({type(_IMPORT_ERROR).__name__}: {_IMPORT_ERROR}): "
+            + (fix if fix else "a half-installed devkit (install nuplan-devkit and NAVSIM's requirements), "
+                               "or PyPI's unrelated 'navsim'"))
 
 
 DEVKIT_STATUS: str = _devkit_status()

@@ -129,3 +129,49 @@ def test_version_says_which_devkit_was_found(capsys):
     out = capsys.readouterr().out
     assert "navsim-wajepa" in out and f"devkit: {devkit.DEVKIT_STATUS}" in out
     assert devkit.DEVKIT_STATUS.startswith("NAVSIM found: version" if devkit.HAVE_NAVSIM else "stand-ins: ")
+
+
+# ------------------------------------------------------------------------------ a NAVSIM environment on a newer Python
+# the errors as Python 3.11 prints them with NAVSIM's pins (hydra-core 1.2.0; pytorch-lightning 2.2.1 beside setuptools 81)
+HYDRA_12_ON_311 = ("mutable default <class 'hydra.conf.JobConf.JobConfig.OverrideDirname'> for field override_dirname "
+                   "is not allowed: use default_factory")
+NO_PKG_RESOURCES = "No module named 'pkg_resources'"
+
+
+def test_the_newer_python_import_errors_are_given_their_fix_and_no_other_error_is():
+    from navsim_wajepa.devkit import known_fix
+
+    assert "pip install 'hydra-core>=1.3'" in known_fix(ValueError(HYDRA_12_ON_311))
+    assert "pip install 'setuptools<81'" in known_fix(ModuleNotFoundError(NO_PKG_RESOURCES))
+    assert known_fix(ModuleNotFoundError("No module named 'nuplan'")) is None
+    assert known_fix(ValueError("mutable default <class 'list'> for field x is not allowed")) is None
+
+
+def test_an_installed_hydra_that_does_not_import_is_a_problem_named_with_its_fix(capsys, clean_roots, monkeypatch):
+    real_import = doctor.importlib.import_module
+
+    def hydra_12_on_python_311(name, *args, **kwargs):
+        if name == "hydra":
+            raise ValueError(HYDRA_12_ON_311)
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(doctor.importlib, "import_module", hydra_12_on_python_311)
+    code, out = _run([], capsys)
+    line = next(row for row in out.splitlines() if "hydra-core" in row)
+    assert code == 0 and line.startswith("problem  hydra-core")
+    assert f"import hydra fails (ValueError: {HYDRA_12_ON_311}): hydra-core 1.2" in line
+    assert line.endswith("pip install 'hydra-core>=1.3'")
+    code, _ = _run(["--strict"], capsys)
+    assert code == 1
+
+
+def test_a_devkit_that_needs_pkg_resources_is_named_with_the_setuptools_fix(tmp_path):
+    fake = _fake_half_installed_navsim(tmp_path)
+    (fake / "navsim" / "agents" / "abstract_agent.py").write_text(f"raise ModuleNotFoundError({NO_PKG_RESOURCES!r})\n")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(fake)] + sys.path))
+    env.pop("NAVSIM_WAJEPA_FORCE_STANDINS", None)
+    result = subprocess.run([sys.executable, "-m", "navsim_wajepa.cli", "--version"], env=env,
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert f"failed to import (ModuleNotFoundError: {NO_PKG_RESOURCES}): setuptools 81 and newer" in result.stdout
+    assert "pip install 'setuptools<81'" in result.stdout and "half-installed" not in result.stdout
