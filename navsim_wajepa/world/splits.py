@@ -21,8 +21,10 @@ def split_digest(root, split: str) -> Dict[str, object]:
     ``navsim_logs/``, ``sensor_blobs/`` and ``synthetic_world/`` folders, in bytewise path order. From
     ``root`` the shell prints the same digest with ``find navsim_logs/<split> sensor_blobs/<split>
     synthetic_world/<split> -type f | LC_ALL=C sort | xargs -d '\\n' sha256sum | sha256sum | cut -c1-16``.
-    A world written again from the same settings, on another machine, has the same digest. The maps,
-    shared by both splits, are left out."""
+    A world written again from the same settings on the same machine has the same digest. On another machine
+    it may not: the study's world, written again by the same code on a rebuilt machine, had another digest
+    while every metric of constant velocity on it was the same to the printed digit (docs/study.md, "The
+    cascaded cells trained again"). The maps, shared by both splits, are left out."""
     root = Path(root)
     files = sorted(p.relative_to(root).as_posix() for folder in SPLIT_FOLDERS
                    for p in (root / folder / split).rglob("*") if p.is_file())
