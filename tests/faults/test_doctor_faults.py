@@ -110,13 +110,19 @@ def _fake_half_installed_navsim(root: Path) -> Path:
     return root
 
 
-def test_a_half_installed_devkit_is_named_with_its_import_error(tmp_path):
-    fake = _fake_half_installed_navsim(tmp_path)
+def _version_beside(fake: Path) -> subprocess.CompletedProcess:
+    """``wajepa --version`` in a fresh process that finds the package ``fake`` holds before any other."""
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(fake)] + sys.path))
     env.pop("NAVSIM_WAJEPA_FORCE_STANDINS", None)
     result = subprocess.run([sys.executable, "-m", "navsim_wajepa.cli", "--version"], env=env,
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
+    return result
+
+
+def test_a_half_installed_devkit_is_named_with_its_import_error(tmp_path):
+    fake = _fake_half_installed_navsim(tmp_path)
+    result = _version_beside(fake)
     assert f"the navsim package at {fake / 'navsim'} failed to import" in result.stdout
     assert "No module named 'nuplan_not_installed_here'" in result.stdout
     assert "half-installed devkit" in result.stderr  # the warning logged at import of the devkit module
@@ -168,10 +174,6 @@ def test_an_installed_hydra_that_does_not_import_is_a_problem_named_with_its_fix
 def test_a_devkit_that_needs_pkg_resources_is_named_with_the_setuptools_fix(tmp_path):
     fake = _fake_half_installed_navsim(tmp_path)
     (fake / "navsim" / "agents" / "abstract_agent.py").write_text(f"raise ModuleNotFoundError({NO_PKG_RESOURCES!r})\n")
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(fake)] + sys.path))
-    env.pop("NAVSIM_WAJEPA_FORCE_STANDINS", None)
-    result = subprocess.run([sys.executable, "-m", "navsim_wajepa.cli", "--version"], env=env,
-                            capture_output=True, text=True, timeout=120)
-    assert result.returncode == 0, result.stderr
+    result = _version_beside(fake)
     assert f"failed to import (ModuleNotFoundError: {NO_PKG_RESOURCES}): setuptools 81 and newer" in result.stdout
     assert "pip install 'setuptools<81'" in result.stdout and "half-installed" not in result.stdout
