@@ -43,8 +43,8 @@ _EDGES = [(i, j) for i in range(8) for j in range(i + 1, 8) if bin(i ^ j).count(
 
 def in_front(corners: np.ndarray, near: float = NEAR_PLANE_M) -> np.ndarray:
     """``[K, 3]``: the part of a box (its 8 camera-frame ``corners``, in ``box_corners``' order) at depth ``z >=
-    near`` (by default the renderer's near plane, so the part the world draws), as the points whose hull it is: the corners in front, and where the box's edges cross the near plane.
-    Empty when the whole box is behind it."""
+    near`` (by default the renderer's near plane, so the part the world draws), as the points whose hull it is:
+    the corners in front, and where the box's edges cross the near plane. Empty when the whole box is behind it."""
     depth = corners[:, 2]
     points = [corners[depth >= near]]
     for i, j in _EDGES:
