@@ -4,6 +4,8 @@ curve point is what a separate evaluation of that step's checkpoint gives."""
 from __future__ import annotations
 
 import json
+import threading
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -20,7 +22,7 @@ from navsim_wajepa.study.curves import (
     measure_without_side_effects,
 )
 from navsim_wajepa.study.protocol import StudySettings
-from navsim_wajepa.study.run import study_cells
+from navsim_wajepa.study.run import Cell, schedule_cells, study_cells
 
 
 def test_a_cell_is_done_only_once_its_record_is_written_after_its_arrays(tmp_path):
@@ -147,6 +149,62 @@ def test_stage1_cells_come_first_and_are_shared_by_the_planners_that_start_from_
     assert by_name["blind/seed_0"].stage1 == "stage1_blind-True/seed_0"
     assert by_name["no_stage1/seed_0"].stage1 is None
     assert [n for n in names if n.startswith("cv/")] == ["cv/seed_0"]  # deterministic: evaluated once
+
+
+def _running_at_most(events, jobs):
+    running = 0
+    for what, _ in events:
+        running += 1 if what == "start" else -1
+        assert running <= jobs
+    return True
+
+
+def test_a_planner_cell_whose_stage1_cell_is_done_takes_a_free_worker_while_another_stage1_cell_trains():
+    todo = [Cell("wajepa/seed_1", "planner", "wajepa", 1, "stage1_paper/seed_1"),
+            Cell("stage1_paper/seed_1", "stage1", "wajepa", 1),
+            Cell("wajepa/seed_0", "planner", "wajepa", 0, "stage1_paper/seed_0"),  # its Stage-1 cell was done before
+            Cell("ego_mlp/seed_0", "planner", "ego_mlp", 0)]
+    events, lock = [], threading.Lock()
+    other_cell_ran = threading.Event()
+
+    def work(cell):
+        with lock:
+            events.append(("start", cell.name))
+        if cell.kind == "stage1":  # the Stage-1 cell trains until the cell that does not need it has run beside it
+            assert other_cell_ran.wait(20), "no planner cell ran while the Stage-1 cell trained"
+        with lock:
+            events.append(("end", cell.name))
+        if cell.name == "wajepa/seed_0":
+            other_cell_ran.set()
+
+    done = []
+    with ThreadPoolExecutor(2) as pool:
+        schedule_cells(todo, 2, lambda cell: pool.submit(work, cell), done.append)
+    assert sorted(c.name for c in done) == sorted(c.name for c in todo)
+    assert events[0] == ("start", "stage1_paper/seed_1")  # Stage-1 cells first
+    assert events.index(("start", "wajepa/seed_0")) < events.index(("end", "stage1_paper/seed_1"))
+    assert events.index(("start", "wajepa/seed_1")) > events.index(("end", "stage1_paper/seed_1"))
+    assert _running_at_most(events, 2)
+
+
+def test_a_failed_stage1_cell_stops_the_schedule_with_its_error_before_the_cells_that_need_it_start():
+    todo = [Cell("stage1_paper/seed_0", "stage1", "wajepa", 0),
+            Cell("wajepa/seed_0", "planner", "wajepa", 0, "stage1_paper/seed_0")]
+    started = []
+
+    def work(cell):
+        started.append(cell.name)
+        raise FloatingPointError(f"{cell.name}: the loss is not finite")
+
+    with ThreadPoolExecutor(2) as pool:
+        with pytest.raises(FloatingPointError, match="stage1_paper/seed_0: the loss is not finite"):
+            schedule_cells(todo, 2, lambda cell: pool.submit(work, cell))
+    assert started == ["stage1_paper/seed_0"]
+
+
+def test_a_schedule_of_no_workers_is_refused():
+    with pytest.raises(ValueError, match="jobs must be positive, got 0"):
+        schedule_cells([Cell("ego_mlp/seed_0", "planner", "ego_mlp", 0)], 0, lambda cell: None)
 
 
 def test_curve_steps_and_the_convergence_rule():

@@ -25,9 +25,10 @@ import json
 import os
 import platform
 import time
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any, Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 import pytorch_lightning as pl
@@ -518,26 +519,45 @@ def _worker_run(cell: Cell) -> str:
     return cell.name
 
 
+def schedule_cells(todo: Sequence[Cell], jobs: int, submit: Callable[[Cell], Future],
+                   on_done: Callable[[Cell], None] = lambda cell: None) -> None:
+    """Run ``todo`` with at most ``jobs`` cells at a time, each started by ``submit`` (which returns its future) as
+    soon as the Stage-1 cell it starts from is no longer among ``todo``'s unfinished cells: Stage-1 cells first, the
+    others in ``todo``'s order. A planner or probe cell whose Stage-1 cell was done before, or that needs none (the
+    MLPs), takes a free worker while another Stage-1 cell still trains. A failed cell stops the schedule with its
+    error (its record is never written); the cells already running finish."""
+    if jobs < 1:
+        raise ValueError(f"jobs must be positive, got {jobs}")
+    waiting = sorted(todo, key=lambda c: c.kind != "stage1")  # stable: todo's order within each kind
+    unfinished = {c.name for c in todo}
+    running: Dict[Future, Cell] = {}
+    while waiting or running:
+        # a Stage-1 cell needs none, so while cells wait, one is always ready or running
+        for cell in [c for c in waiting if c.stage1 not in unfinished][:jobs - len(running)]:
+            waiting.remove(cell)
+            running[submit(cell)] = cell
+        finished, _ = wait(running, return_when=FIRST_COMPLETED)
+        for future in finished:
+            cell = running.pop(future)
+            future.result()
+            unfinished.discard(cell.name)
+            on_done(cell)
+
+
 def run_cells_in_workers(runner: StudyRunner, todo: Sequence[Cell]) -> None:
-    """Run ``todo`` in ``runner.jobs`` worker processes with ``threads // jobs`` torch threads each: every
-    Stage-1 cell first, then the planner cells. Small models use one core far better than two threads of
-    one process, so on a CPU this is the study's fastest way through its cells; each worker reads the
-    world's features once."""
+    """Run ``todo`` in ``runner.jobs`` worker processes with ``threads // jobs`` torch threads each, in the order of
+    ``schedule_cells``. Small models use one core far better than two threads of one process, so on a CPU this is
+    the study's fastest way through its cells; each worker reads the world's features once."""
     import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
 
     threads = max(1, torch.get_num_threads() // runner.jobs)
     context = multiprocessing.get_context("spawn")
     bar = tqdm(total=len(todo), desc=f"study cells ({runner.jobs} workers)", disable=not runner.progress)
     with ProcessPoolExecutor(runner.jobs, mp_context=context, initializer=_worker_init,
                              initargs=(str(runner.out), runner.settings, threads, runner.keep_curve_checkpoints)) as pool:
-        for phase in ("stage1", "planner"):
-            futures = [pool.submit(_worker_run, c) for c in todo if (c.kind == "stage1") == (phase == "stage1")]
-            for future in as_completed(futures):
-                future.result()  # a failed cell stops the study with its error; its record is never written
-                bar.update(1)
+        schedule_cells(todo, runner.jobs, lambda cell: pool.submit(_worker_run, cell), lambda cell: bar.update(1))
     bar.close()
 
 
-__all__ = ["StudyRunner", "final_checkpoint", "StudyData", "Cell", "study_cells", "write_study_world", "TRAIN_SPLIT", "TEST_SPLIT",
+__all__ = ["StudyRunner", "final_checkpoint", "StudyData", "Cell", "study_cells", "schedule_cells", "write_study_world", "TRAIN_SPLIT", "TEST_SPLIT",
            "StudyStateError"]
