@@ -155,7 +155,10 @@ def train_agent(agent, train_set: Dataset, val_set: Optional[Dataset] = None, ma
                 progress: bool = True, extra_callbacks: Sequence[pl.Callback] = (),
                 resume_from: Optional[Path] = None) -> Tuple[AgentLightningModule, pl.Trainer]:
     """``run_training.py``'s main on the CPU: seed, wrap, DataLoader, Trainer(callbacks from the agent), fit;
-    with ``resume_from``, the fit goes on from that Lightning checkpoint (``Trainer.fit(ckpt_path=...)``)."""
+    with ``resume_from``, the fit goes on from that Lightning checkpoint (``Trainer.fit(ckpt_path=...)``).
+    One difference from NAVSIM's loader: the last partial batch of an epoch is dropped, so that every optimiser
+    step sees ``batch_size`` scenes and a budget in steps is one in samples (NAVSIM's keeps it: with 5029 scenes
+    in batches of 16, one step of 5 scenes per epoch)."""
     pl.seed_everything(seed, workers=True)
     module = AgentLightningModule(agent)
     loader = torch.utils.data.DataLoader(train_set, batch_size=batch_size, shuffle=True, num_workers=0, drop_last=True)
