@@ -151,6 +151,12 @@ def test_stage1_cells_come_first_and_are_shared_by_the_planners_that_start_from_
     assert [n for n in names if n.startswith("cv/")] == ["cv/seed_0"]  # deterministic: evaluated once
 
 
+def test_constant_velocity_is_one_cell_whichever_training_seeds_run_so_a_run_of_later_seeds_reuses_it():
+    later = study_cells(StudySettings.quick().with_overrides(training_seeds=(2, 1)))
+    assert [c.name for c in later if c.planner == "cv"] == ["cv/seed_0"]
+    assert {c.seed for c in later if c.planner != "cv"} == {1, 2}
+
+
 def _running_at_most(events, jobs):
     running = 0
     for what, _ in events:

@@ -201,8 +201,10 @@ def study_cells(settings: StudySettings) -> List[Cell]:
     planners: List[Cell] = []
     for seed in settings.training_seeds:
         for p in (planner(k) for k in settings.planners):
-            if p.kind == "constant_velocity" and seed != settings.training_seeds[0]:
-                continue  # deterministic: evaluated once
+            if p.kind == "constant_velocity":
+                if seed == settings.training_seeds[0]:  # deterministic: one cell, seed 0's, whichever seeds run, so
+                    planners.append(Cell(f"{p.key}/seed_0", "planner", p.key, 0))  # a run of other seeds reuses it
+                continue
             needs = None
             if p.stage1 is not None:
                 needs = f"stage1_{stage1_name(p.stage1)}/seed_{seed}"
