@@ -2,7 +2,8 @@
 interrupted write never leaves a half-written file under the final name; pickles that
 numpy 1 and numpy 2 both load (``dump_portable_pickle`` / ``write_portable_pickle``); and the
 one restricted unpickler every pickle we read goes through (``load_pickle`` / ``loads_pickle``:
-data is never code, see ``RestrictedUnpickler``)."""
+data is never code, see ``RestrictedUnpickler``); and ``folder_lock``, so that two runs never write one
+output folder at once."""
 
 from __future__ import annotations
 
@@ -14,7 +15,9 @@ import io
 import operator
 import os
 import pickle
+import socket
 import tempfile
+import time
 from pathlib import Path
 from typing import IO, Callable, FrozenSet, Iterator, Optional, Sequence, Set, Tuple, Union
 
@@ -176,6 +179,47 @@ def check_output_dir(out: PathLike, inputs: Sequence[PathLike] = (), option: str
         raise OutputPathError(f"{option} {out}: {existing} is a file, so the folder cannot be created")
     _check_writable(existing, option, out)
     return out
+
+
+class FolderInUseError(UsageError):
+    """Another process holds the folder's lock (``folder_lock``)."""
+
+
+@contextlib.contextmanager
+def folder_lock(folder: PathLike, command: str, name: str = ".lock") -> Iterator[Path]:
+    """Hold ``folder/name`` locked (``fcntl.flock``, exclusive) while the block runs, so that two runs of
+    ``command`` never write one folder at once; ``FolderInUseError`` names the folder and the holder
+    (process id, host, start time, read from the file) when another process holds it.
+
+    The kernel releases the lock when its holder ends, however it ends (``kill -9``, a node lost to a
+    cluster's scheduler), so a stopped run never leaves a stale lock to delete by hand; Linux carries
+    ``flock`` over NFS as a byte-range lock, so runs on two hosts sharing the folder see each other too. The
+    file stays behind after the block (it describes its last holder); it is only ever locked, never read
+    for the lock itself. Where ``fcntl`` is missing (Windows) the block runs unlocked."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not a platform NAVSIM runs on
+        yield Path(folder) / name
+        return
+    path = Path(folder) / name
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a+", encoding="utf-8") as handle:
+        try:
+            fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            handle.seek(0)
+            holder = " ".join(handle.read().split()) or "a process that has not written its name yet"
+            raise FolderInUseError(f"{folder}: another {command} is writing this folder ({holder}); wait for it "
+                                   "to end or choose another folder") from None
+        try:
+            handle.seek(0)
+            handle.truncate()
+            handle.write(f"pid {os.getpid()} on {socket.gethostname()}, since "
+                         f"{time.strftime('%Y-%m-%d %H:%M:%S', time.localtime())}\n")
+            handle.flush()
+            yield path
+        finally:
+            fcntl.flock(handle.fileno(), fcntl.LOCK_UN)
 
 
 def _is_under(path: Path, folder: Path) -> bool:

@@ -3,7 +3,14 @@ import stat
 
 import pytest
 
-from navsim_wajepa.fileio import atomic_path, atomic_write_bytes, atomic_write_text, file_sha256
+from navsim_wajepa.fileio import (
+    FolderInUseError,
+    atomic_path,
+    atomic_write_bytes,
+    atomic_write_text,
+    file_sha256,
+    folder_lock,
+)
 
 
 def _umask() -> int:
@@ -81,3 +88,34 @@ def test_file_sha256_is_what_sha256sum_prints_across_block_boundaries(tmp_path):
         path.write_bytes(data)
         assert file_sha256(path) == hashlib.sha256(data).hexdigest(), size
 
+
+
+def test_a_folder_lock_refuses_a_second_holder_and_is_free_again_after_the_block(tmp_path):
+    with folder_lock(tmp_path / "out", "wajepa study") as path:
+        assert f"pid {os.getpid()} on " in path.read_text()
+        with pytest.raises(FolderInUseError, match=r"out: another wajepa study is writing this folder \(pid \d+"):
+            with folder_lock(tmp_path / "out", "wajepa study"):
+                pass
+    with folder_lock(tmp_path / "out", "wajepa study"):  # released: a later run takes it
+        pass
+
+
+def test_the_lock_of_a_killed_holder_is_released_by_the_kernel(tmp_path):
+    import signal
+    import subprocess
+    import sys
+
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time\nfrom navsim_wajepa.fileio import folder_lock\n"
+         f"with folder_lock({str(tmp_path)!r}, 'wajepa study'):\n    print('held', flush=True)\n    time.sleep(600)\n"],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(FolderInUseError, match=f"pid {holder.pid} on "):
+            with folder_lock(tmp_path, "wajepa study"):
+                pass
+    finally:
+        holder.send_signal(signal.SIGKILL)
+        holder.wait(timeout=30)
+    with folder_lock(tmp_path, "wajepa study") as path:  # no stale lock to delete by hand
+        assert f"pid {os.getpid()} on " in path.read_text()

@@ -12,32 +12,37 @@ from typing import Any, Dict, List, Optional, Sequence
 
 import torch
 
-from ..fileio import check_output_dir
+from ..fileio import check_output_dir, folder_lock
 from .cells import StudyStateError
 from .curves import curve_steps
 from .protocol import OPEN_LOOP_NOISE, PLANNER_KEYS, StudySettings, planner
 from .run import StudyRunner
+
+STUDY_LOCK = "study.lock"  # in the study's folder, while a run of ``wajepa study`` writes it
 
 
 def run_study(out_dir: Path, settings: StudySettings, progress: bool = True, pdms: bool = False,
               pdms_seeds: Optional[Sequence[int]] = None, resume: bool = False, jobs: int = 1,
               keep_curve_checkpoints: bool = False, stage1_only: bool = False) -> Dict[str, Any]:
     """The whole study (``stage1_only``: its Stage-1 cells alone); writes its outputs into ``out_dir`` and
-    returns the results dict."""
+    returns the results dict. The folder is locked while it runs (``STUDY_LOCK``): a second study in the same
+    folder stops with ``FolderInUseError`` before it touches a cell."""
     from . import report
 
     runner = StudyRunner(out_dir, settings, progress, resume=resume, jobs=jobs, keep_curve_checkpoints=keep_curve_checkpoints)
-    results = runner.run(kinds=("stage1",) if stage1_only else None)
-    if pdms:
-        from .pdms import pdms_goals, score_planners
+    runner.check_state()  # a refused folder is left as it was, without a lock file
+    with folder_lock(out_dir, "wajepa study", STUDY_LOCK):
+        results = runner.run(kinds=("stage1",) if stage1_only else None)
+        if pdms:
+            from .pdms import pdms_goals, score_planners
 
-        t = time.time()
-        results["pdms"] = score_planners(runner, seeds=pdms_seeds or settings.sampling_seeds)
-        results["goals"] = results["goals"] + pdms_goals(results["pdms"]["planners"])
-        results["timings_s"]["pdms"] = round(time.time() - t, 1)
-        results["timings_s"]["total"] = round(results["timings_s"]["total"] + results["timings_s"]["pdms"], 1)
-    results["plots"] = report.write_plots(Path(out_dir), results, runner)
-    report.write_outputs(Path(out_dir), results)
+            t = time.time()
+            results["pdms"] = score_planners(runner, seeds=pdms_seeds or settings.sampling_seeds)
+            results["goals"] = results["goals"] + pdms_goals(results["pdms"]["planners"])
+            results["timings_s"]["pdms"] = round(time.time() - t, 1)
+            results["timings_s"]["total"] = round(results["timings_s"]["total"] + results["timings_s"]["pdms"], 1)
+        results["plots"] = report.write_plots(Path(out_dir), results, runner)
+        report.write_outputs(Path(out_dir), results)
     return results
 
 

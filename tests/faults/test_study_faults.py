@@ -100,6 +100,22 @@ def test_a_folder_with_done_cells_needs_resume(tmp_path, capsys):
     assert _files(out) == before
 
 
+def test_a_second_study_in_a_folder_another_study_is_writing_is_refused_and_changes_nothing(tmp_path, capsys):
+    import os
+
+    from navsim_wajepa.fileio import folder_lock
+    from navsim_wajepa.study.main import STUDY_LOCK
+
+    out = tmp_path / "study"
+    _done_cell(out, StudySettings.quick(), "no_stage1/seed_0")
+    with folder_lock(out, "wajepa study", STUDY_LOCK):  # the study that is running
+        before = _files(out)
+        code, err = _run(["--quick", "--out", out, "--no-progress", "--resume"], capsys)
+        assert code == 2 and "another wajepa study is writing this folder" in err and str(out) in err
+        assert f"pid {os.getpid()}" in err and "Traceback" not in err
+        assert _files(out) == before
+
+
 def test_resume_with_other_settings_names_every_difference_and_touches_nothing(tmp_path, capsys):
     out = tmp_path / "study"
     _done_cell(out, StudySettings.quick().with_overrides(stage2_steps=70), "no_stage1/seed_0")
