@@ -208,6 +208,39 @@ def test_a_failed_stage1_cell_stops_the_schedule_with_its_error_before_the_cells
     assert started == ["stage1_paper/seed_0"]
 
 
+def test_a_failed_cell_is_reported_at_once_naming_the_cells_still_running_and_no_other_cell_starts():
+    todo = [Cell("ego_mlp/seed_0", "planner", "ego_mlp", 0), Cell("cv/seed_0", "planner", "cv", 0),
+            Cell("ego_mlp/seed_1", "planner", "ego_mlp", 1)]
+    reported, started = threading.Event(), []
+    calls = []
+
+    def work(cell):
+        started.append(cell.name)
+        if cell.name == "cv/seed_0":
+            raise FloatingPointError("cv/seed_0: the loss is not finite")
+        assert reported.wait(20), "the failure was not reported while this cell still ran"
+
+    def on_failure(cell, error, running):
+        calls.append((cell.name, str(error), [c.name for c in running]))
+        reported.set()
+
+    with ThreadPoolExecutor(2) as pool:
+        with pytest.raises(FloatingPointError, match="cv/seed_0: the loss is not finite"):
+            schedule_cells(todo, 2, lambda cell: pool.submit(work, cell), on_failure=on_failure)
+    assert calls == [("cv/seed_0", "cv/seed_0: the loss is not finite", ["ego_mlp/seed_0"])]
+    assert sorted(started) == ["cv/seed_0", "ego_mlp/seed_0"]  # ego_mlp/seed_1 never started
+
+
+def test_the_failure_report_names_the_cell_the_error_and_how_to_stop_the_running_cells(capsys):
+    from navsim_wajepa.study.run import _report_failure
+
+    _report_failure(Cell("stage1_paper/seed_1", "stage1", "wajepa", 1), FloatingPointError("loss is\nnan"),
+                    [Cell("wajepa/seed_0", "planner", "wajepa", 0, "stage1_paper/seed_0")])
+    err = capsys.readouterr().err
+    assert "cell stage1_paper/seed_1 failed (FloatingPointError: loss is nan)" in err
+    assert "the 1 cell(s) still running end (wajepa/seed_0)" in err and "--resume" in err
+
+
 def test_a_schedule_of_no_workers_is_refused():
     with pytest.raises(ValueError, match="jobs must be positive, got 0"):
         schedule_cells([Cell("ego_mlp/seed_0", "planner", "ego_mlp", 0)], 0, lambda cell: None)

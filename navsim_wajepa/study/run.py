@@ -24,6 +24,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
@@ -522,12 +523,15 @@ def _worker_run(cell: Cell) -> str:
 
 
 def schedule_cells(todo: Sequence[Cell], jobs: int, submit: Callable[[Cell], Future],
-                   on_done: Callable[[Cell], None] = lambda cell: None) -> None:
+                   on_done: Callable[[Cell], None] = lambda cell: None,
+                   on_failure: Callable[[Cell, BaseException, List[Cell]], None] = lambda cell, error, running: None
+                   ) -> None:
     """Run ``todo`` with at most ``jobs`` cells at a time, each started by ``submit`` (which returns its future) as
     soon as the Stage-1 cell it starts from is no longer among ``todo``'s unfinished cells: Stage-1 cells first, the
     others in ``todo``'s order. A planner or probe cell whose Stage-1 cell was done before, or that needs none (the
     MLPs), takes a free worker while another Stage-1 cell still trains. A failed cell stops the schedule with its
-    error (its record is never written); the cells already running finish."""
+    error (its record is never written), after ``on_failure(cell, error, cells still running)``: no other cell
+    starts, and the cells already running are the caller's to wait for."""
     if jobs < 1:
         raise ValueError(f"jobs must be positive, got {jobs}")
     waiting = sorted(todo, key=lambda c: c.kind != "stage1")  # stable: todo's order within each kind
@@ -541,7 +545,10 @@ def schedule_cells(todo: Sequence[Cell], jobs: int, submit: Callable[[Cell], Fut
         finished, _ = wait(running, return_when=FIRST_COMPLETED)
         for future in finished:
             cell = running.pop(future)
-            future.result()
+            error = future.exception()
+            if error is not None:
+                on_failure(cell, error, [c for f, c in running.items() if f not in finished])
+                raise error
             unfinished.discard(cell.name)
             on_done(cell)
 
@@ -557,8 +564,17 @@ def run_cells_in_workers(runner: StudyRunner, todo: Sequence[Cell]) -> None:
     bar = tqdm(total=len(todo), desc=f"study cells ({runner.jobs} workers)", disable=not runner.progress)
     with ProcessPoolExecutor(runner.jobs, mp_context=context, initializer=_worker_init,
                              initargs=(str(runner.out), runner.settings, threads, runner.keep_curve_checkpoints)) as pool:
-        schedule_cells(todo, runner.jobs, lambda cell: pool.submit(_worker_run, cell), lambda cell: bar.update(1))
+        schedule_cells(todo, runner.jobs, lambda cell: pool.submit(_worker_run, cell), lambda cell: bar.update(1),
+                       _report_failure)
     bar.close()
+
+
+def _report_failure(cell: Cell, error: BaseException, running: List[Cell]) -> None:
+    """Say at once that ``cell`` failed, not only when the cells still running (hours, at full size) are done."""
+    text = " ".join(f"{type(error).__name__}: {error}".split())
+    waits = (f"; the study stops when the {len(running)} cell(s) still running end ({', '.join(c.name for c in running)}): "
+             "Ctrl-C stops them now, and --resume goes on from their last resume points" if running else "")
+    print(f"\nwajepa study: cell {cell.name} failed ({text}){waits}", file=sys.stderr, flush=True)
 
 
 __all__ = ["StudyRunner", "final_checkpoint", "StudyData", "Cell", "study_cells", "schedule_cells", "write_study_world", "TRAIN_SPLIT", "TEST_SPLIT",
