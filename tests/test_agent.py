@@ -165,6 +165,22 @@ def test_lightning_fit_runs_navsims_callbacks_and_updates_the_ema_target(logs):
     assert any(moved)
 
 
+def test_the_validation_loss_is_a_function_of_the_weights_and_leaves_the_global_generator_alone(logs):
+    agent = WAJEPAAgent(SAMPLING, tiny_agent_config())
+    features, targets = next(iter(DataLoader(_dataset(logs, agent), batch_size=2, shuffle=False)))
+    agent.eval()
+    with torch.no_grad():
+        state = torch.get_rng_state()
+        first = agent.compute_loss(features, targets, agent.forward(features))
+        assert torch.equal(torch.get_rng_state(), state)  # no draw from the global generator
+        torch.manual_seed(123)  # whatever the global generator holds
+        assert torch.equal(agent.compute_loss(features, targets, agent.forward(features)), first)
+        agent.train()  # training draws from the global generator, as every other draw of a step
+        state = torch.get_rng_state()
+        agent.compute_loss(features, targets, agent.forward(features))
+        assert not torch.equal(torch.get_rng_state(), state)
+
+
 def _save_lightning_checkpoint(agent: WAJEPAAgent, path: Path) -> None:
     module = AgentLightningModule(agent)
     torch.save({"state_dict": module.state_dict(), "epoch": 0, "global_step": 1}, path)

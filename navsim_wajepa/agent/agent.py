@@ -44,6 +44,7 @@ from .targets import WAJEPATargetBuilder
 logger = logging.getLogger(__name__)
 
 TARGET_ENCODER_PREFIX = "model.target_encoder."
+VALIDATION_NOISE_SEED = 0  # the flow times and noise of every validation batch (compute_loss in evaluation mode)
 
 
 class WAJEPAAgent(AbstractAgent):
@@ -154,12 +155,19 @@ class WAJEPAAgent(AbstractAgent):
 
     def compute_loss(self, features: Dict[str, Tensor], targets: Dict[str, Tensor],
                      predictions: Dict[str, Tensor]) -> Tensor:
+        """L_Stage2 of the batch. In training, the flow times and noise come from torch's global generator, as
+        every draw of a training step does; in evaluation mode (NAVSIM's validation pass) from a generator seeded
+        with ``VALIDATION_NOISE_SEED`` at every call, so the validation loss is a function of the weights alone
+        (comparable from epoch to epoch) and the pass takes none of the global generator's draws. (The validation
+        loader still takes one: torch's DataLoader draws a base seed for every iterator it starts.)"""
         future = self._cameras(targets, "future_cameras") if self.model.cfg.needs_targets else None
+        context = predictions["context"]
+        generator = None if self.training else torch.Generator(device=context.device).manual_seed(VALIDATION_NOISE_SEED)
         loss, logs = self.model.stage2_loss(
             # Normalise here with the agent's own (checkpointed) statistics rather than trusting a
             # cached trajectory_normalized that another config may have written.
-            predictions["context"], future, self._real(self.normalizer.normalize(targets["trajectory"].float())),
-            self._real(features["history_actions"]), self._real(features["ego_state"]),
+            context, future, self._real(self.normalizer.normalize(targets["trajectory"].float())),
+            self._real(features["history_actions"]), self._real(features["ego_state"]), generator,
         )
         self.last_logs = logs
         if self.training:  # NAVSIM's loop would log NaN and checkpoint NaN weights: stop the run instead
