@@ -186,40 +186,52 @@ class FolderInUseError(UsageError):
 
 
 @contextlib.contextmanager
-def folder_lock(folder: PathLike, command: str, name: str = ".lock") -> Iterator[Path]:
-    """Hold ``folder/name`` locked (``fcntl.flock``, exclusive) while the block runs, so that two runs of
-    ``command`` never write one folder at once; ``FolderInUseError`` names the folder and the holder
-    (process id, host, start time, read from the file) when another process holds it.
+def folder_lock(folder: PathLike, command: str, lock: Optional[PathLike] = None) -> Iterator[Path]:
+    """Hold the lock file ``lock`` (default ``folder/.lock``) while the block runs, so that two runs of ``command``
+    never write ``folder`` at once; ``FolderInUseError`` names the folder and the holder (process id, host, start
+    time, which the holder writes into the file) when another process holds it.
 
-    The kernel releases the lock when its holder ends, however it ends (``kill -9``, a node lost to a
-    cluster's scheduler), so a stopped run never leaves a stale lock to delete by hand; Linux carries
-    ``flock`` over NFS as a byte-range lock, so runs on two hosts sharing the folder see each other too. The
-    file stays behind after the block (it describes its last holder); it is only ever locked, never read
-    for the lock itself. Where ``fcntl`` is missing (Windows) the block runs unlocked."""
+    The lock is the kernel's (``fcntl.flock``, exclusive), so it ends with its holder however the holder ends
+    (``kill -9``, a node lost to a cluster's scheduler): a stopped run never leaves a lock to delete by hand, and a
+    lock file a killed run left is simply taken. Linux carries ``flock`` over NFS as a byte-range lock, so runs on
+    two hosts sharing the folder see each other too. The file is removed when the block ends; a run that locked a
+    file since removed (it opened the name before the holder removed it) tries again on the file now there. Where
+    ``fcntl`` is missing (Windows) the block runs unlocked."""
+    path = Path(lock) if lock is not None else Path(folder) / ".lock"
     try:
         import fcntl
     except ImportError:  # pragma: no cover - not a platform NAVSIM runs on
-        yield Path(folder) / name
+        yield path
         return
-    path = Path(folder) / name
     path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "a+", encoding="utf-8") as handle:
+    while True:
+        handle = open(path, "a+", encoding="utf-8")
         try:
             fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
             handle.seek(0)
             holder = " ".join(handle.read().split()) or "a process that has not written its name yet"
-            raise FolderInUseError(f"{folder}: another {command} is writing this folder ({holder}); wait for it "
-                                   "to end or choose another folder") from None
+            handle.close()
+            raise FolderInUseError(f"{folder}: another {command} is writing this folder ({holder}, lock {path}); "
+                                   "wait for it to end, or choose another folder") from None
         try:
-            handle.seek(0)
-            handle.truncate()
-            handle.write(f"pid {os.getpid()} on {socket.gethostname()}, since "
-                         f"{time.strftime('%Y-%m-%d %H:%M:%S', time.localtime())}\n")
-            handle.flush()
-            yield path
-        finally:
-            fcntl.flock(handle.fileno(), fcntl.LOCK_UN)
+            same = os.path.samestat(os.fstat(handle.fileno()), os.stat(path))
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        handle.close()  # the holder removed the file we opened: lock the one now there
+    try:
+        handle.seek(0)
+        handle.truncate()
+        handle.write(f"pid {os.getpid()} on {socket.gethostname()}, since "
+                     f"{time.strftime('%Y-%m-%d %H:%M:%S', time.localtime())}\n")
+        handle.flush()
+        yield path
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            path.unlink()  # while still locked, so no one locks the old file after us
+        handle.close()
 
 
 def _is_under(path: Path, folder: Path) -> bool:

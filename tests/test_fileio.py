@@ -90,14 +90,16 @@ def test_file_sha256_is_what_sha256sum_prints_across_block_boundaries(tmp_path):
 
 
 
-def test_a_folder_lock_refuses_a_second_holder_and_is_free_again_after_the_block(tmp_path):
+def test_a_folder_lock_refuses_a_second_holder_and_is_removed_and_free_again_after_the_block(tmp_path):
     with folder_lock(tmp_path / "out", "wajepa study") as path:
-        assert f"pid {os.getpid()} on " in path.read_text()
+        assert path == tmp_path / "out" / ".lock" and f"pid {os.getpid()} on " in path.read_text()
         with pytest.raises(FolderInUseError, match=r"out: another wajepa study is writing this folder \(pid \d+"):
             with folder_lock(tmp_path / "out", "wajepa study"):
                 pass
-    with folder_lock(tmp_path / "out", "wajepa study"):  # released: a later run takes it
-        pass
+        assert path.exists()  # the refused run left the holder's lock alone
+    assert not path.exists()
+    with folder_lock(tmp_path / "out", "wajepa study", tmp_path / "beside.lock") as path:  # released: a later run takes it
+        assert path == tmp_path / "beside.lock"
 
 
 def test_the_lock_of_a_killed_holder_is_released_by_the_kernel(tmp_path):
@@ -117,5 +119,26 @@ def test_the_lock_of_a_killed_holder_is_released_by_the_kernel(tmp_path):
     finally:
         holder.send_signal(signal.SIGKILL)
         holder.wait(timeout=30)
+    assert (tmp_path / ".lock").exists()  # a killed holder cannot remove its file, and needs not: no process holds it
     with folder_lock(tmp_path, "wajepa study") as path:  # no stale lock to delete by hand
         assert f"pid {os.getpid()} on " in path.read_text()
+
+
+def test_a_run_that_opened_a_lock_file_its_holder_then_removed_locks_the_file_now_there(tmp_path, monkeypatch):
+    import fcntl
+
+    from navsim_wajepa import fileio
+
+    lock, real_flock = tmp_path / ".lock", fcntl.flock
+    flocks = []
+
+    def flock(fd, operation):  # the holder ends between our open() and our flock(): its file goes, a new run's comes
+        if not flocks:
+            lock.unlink()
+            lock.write_text("pid 1 on elsewhere\n")
+        flocks.append(fd)
+        return real_flock(fd, operation)
+
+    monkeypatch.setattr(fcntl, "flock", flock)
+    with fileio.folder_lock(tmp_path, "wajepa study") as path:
+        assert len(flocks) == 2 and f"pid {os.getpid()} on " in path.read_text()

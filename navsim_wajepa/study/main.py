@@ -31,7 +31,7 @@ def run_study(out_dir: Path, settings: StudySettings, progress: bool = True, pdm
 
     runner = StudyRunner(out_dir, settings, progress, resume=resume, jobs=jobs, keep_curve_checkpoints=keep_curve_checkpoints)
     runner.check_state()  # a refused folder is left as it was, without a lock file
-    with folder_lock(out_dir, "wajepa study", STUDY_LOCK):
+    with folder_lock(out_dir, "wajepa study", Path(out_dir) / STUDY_LOCK):
         results = runner.run(kinds=("stage1",) if stage1_only else None)
         if pdms:
             from .pdms import pdms_goals, score_planners

@@ -6,19 +6,19 @@ the ``wajepa make-world`` command."""
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
 import shutil
 import sys
 import tempfile
 from pathlib import Path
-from typing import Iterator, List, Optional, Sequence, Tuple
+from typing import List, Optional, Sequence, Tuple
 
 from navsim_wajepa.fileio import (
     WORLD_RECORD_CLASSES,
     atomic_write_text,
     check_output_dir,
+    folder_lock,
     load_pickle,
     write_portable_pickle,
 )
@@ -128,38 +128,14 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
-LOCK_NAME = ".{name}.make-world.lock"  # beside the target: holds the pid of the run writing it
+LOCK_NAME = ".{name}.make-world.lock"  # beside the target, while a run writes it: names that run
 
 
-@contextlib.contextmanager
-def world_lock(out: Path) -> Iterator[None]:
-    """Hold the lock of the world folder ``out`` while a world is written into it: two runs into one
-    folder at once would each replace the other's world. A lock whose process is gone (kill -9) is
-    taken over; a live one is a ``WorldLockedError`` naming that process."""
-    lock = out.parent / LOCK_NAME.format(name=out.name)
-    for _ in range(2):
-        try:
-            handle = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-        except FileExistsError:
-            text = lock.read_text().strip() if lock.is_file() else ""
-            if text.isdigit() and _pid_alive(int(text)) and int(text) != os.getpid():
-                raise WorldLockedError(f"{out} is being written by another make-world (process {text}, lock {lock}); "
-                                       "wait for it to finish, or write into another folder") from None
-            lock.unlink(missing_ok=True)  # left by a run that was killed: take it over
-            continue
-        with os.fdopen(handle, "w") as fh:
-            fh.write(f"{os.getpid()}\n")
-        break
-    else:
-        raise WorldLockedError(f"could not take the lock {lock} of {out}")
-    try:
-        yield
-    finally:
-        lock.unlink(missing_ok=True)
-
-
-class WorldLockedError(FileExistsError):
-    """Another live process holds the lock of the world folder (``world_lock``)."""
+def world_lock(out: Path):
+    """Hold the lock of the world folder ``out`` while a world is written into it (``fileio.folder_lock``): two
+    runs into one folder at once would each replace the other's world. The second is refused with a
+    ``FolderInUseError`` naming the first's process; a lock file left by a killed run is taken."""
+    return folder_lock(out, "make-world", out.parent / LOCK_NAME.format(name=out.name))
 
 
 def recover_interrupted(out: Path) -> List[str]:

@@ -108,7 +108,7 @@ def test_a_second_study_in_a_folder_another_study_is_writing_is_refused_and_chan
 
     out = tmp_path / "study"
     _done_cell(out, StudySettings.quick(), "no_stage1/seed_0")
-    with folder_lock(out, "wajepa study", STUDY_LOCK):  # the study that is running
+    with folder_lock(out, "wajepa study", out / STUDY_LOCK):  # the study that is running
         before = _files(out)
         code, err = _run(["--quick", "--out", out, "--no-progress", "--resume"], capsys)
         assert code == 2 and "another wajepa study is writing this folder" in err and str(out) in err

@@ -13,10 +13,10 @@ from pathlib import Path
 
 import pytest
 
-from navsim_wajepa.fileio import OutputPathError
+from navsim_wajepa.fileio import FolderInUseError, OutputPathError
 from navsim_wajepa.study.protocol import StudySettings
 from navsim_wajepa.study.run import write_study_world
-from navsim_wajepa.world.write import LOCK_NAME, WorldLockedError, write_world
+from navsim_wajepa.world.write import LOCK_NAME, write_world
 
 
 def test_the_study_world_writer_refuses_maps_it_did_not_write(tmp_path):
@@ -40,8 +40,12 @@ def test_demo_with_a_folder_holding_foreign_logs_exits_2_and_keeps_them(tmp_path
 
 
 @pytest.fixture
-def other_process():
-    proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+def other_process(tmp_path):
+    """Another make-world's process, holding the lock of ``tmp_path/world`` until the test ends."""
+    code = ("import sys, time\nfrom pathlib import Path\nfrom navsim_wajepa.world.write import world_lock\n"
+            f"with world_lock(Path({str(tmp_path / 'world')!r})):\n    print('held', flush=True)\n    time.sleep(600)\n")
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "held"
     yield proc.pid
     proc.kill()
     proc.wait()
@@ -49,18 +53,17 @@ def other_process():
 
 def test_a_second_make_world_into_a_locked_folder_names_the_other_process(tmp_path, other_process, run_wajepa):
     out = tmp_path / "world"
-    (tmp_path / LOCK_NAME.format(name="world")).write_text(f"{other_process}\n")
-    with pytest.raises(WorldLockedError, match=rf"another make-world \(process {other_process}"):
+    with pytest.raises(FolderInUseError, match=rf"another make-world is writing this folder \(pid {other_process} on "):
         write_world(out, num_logs=1, num_frames=14, image_size=(32, 18), maps=False, write_lidar=False)
     code, _, err = run_wajepa("make-world", out, "--logs", "1", "--frames", "14", "--no-maps")
-    assert code == 2 and str(other_process) in err
+    assert code == 2 and f"pid {other_process}" in err and "Traceback" not in err
     assert not out.exists()
 
 
 def test_a_lock_left_by_a_killed_make_world_is_taken_over(tmp_path):
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
     lock = tmp_path / LOCK_NAME.format(name="world")
-    lock.write_text(dead.stdout)
+    lock.write_text(f"pid {dead.stdout.strip()} on this host\n")  # a file with no process holding it
     info = write_world(tmp_path / "world", num_logs=1, num_frames=14, image_size=(32, 18), maps=False, write_lidar=False)
     assert info.log_names and not lock.exists()
 
