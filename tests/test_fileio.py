@@ -89,7 +89,6 @@ def test_file_sha256_is_what_sha256sum_prints_across_block_boundaries(tmp_path):
         assert file_sha256(path) == hashlib.sha256(data).hexdigest(), size
 
 
-
 def test_a_folder_lock_refuses_a_second_holder_and_is_removed_and_free_again_after_the_block(tmp_path):
     with folder_lock(tmp_path / "out", "wajepa study") as path:
         assert path == tmp_path / "out" / ".lock" and f"pid {os.getpid()} on " in path.read_text()

@@ -12,7 +12,7 @@ import shutil
 import sys
 import tempfile
 from pathlib import Path
-from typing import List, Optional, Sequence, Tuple
+from typing import ContextManager, List, Optional, Sequence, Tuple
 
 from navsim_wajepa.fileio import (
     WORLD_RECORD_CLASSES,
@@ -131,7 +131,7 @@ def _pid_alive(pid: int) -> bool:
 LOCK_NAME = ".{name}.make-world.lock"  # beside the target, while a run writes it: names that run
 
 
-def world_lock(out: Path):
+def world_lock(out: Path) -> ContextManager[Path]:
     """Hold the lock of the world folder ``out`` while a world is written into it (``fileio.folder_lock``): two
     runs into one folder at once would each replace the other's world. The second is refused with a
     ``FolderInUseError`` naming the first's process; a lock file left by a killed run is taken."""
