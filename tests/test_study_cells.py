@@ -4,7 +4,12 @@ curve point is what a separate evaluation of that step's checkpoint gives."""
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
+import sys
 import threading
+import time
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -22,7 +27,7 @@ from navsim_wajepa.study.curves import (
     measure_without_side_effects,
 )
 from navsim_wajepa.study.protocol import StudySettings
-from navsim_wajepa.study.run import Cell, schedule_cells, study_cells
+from navsim_wajepa.study.schedule import Cell, schedule_cells, study_cells
 
 
 def test_a_cell_is_done_only_once_its_record_is_written_after_its_arrays(tmp_path):
@@ -74,7 +79,7 @@ def test_cells_of_other_settings_are_refused_with_the_differences_named(tmp_path
 
 
 def test_a_done_cell_is_kept_when_only_settings_it_never_reads_differ(tmp_path):
-    from navsim_wajepa.study.run import settings_not_read
+    from navsim_wajepa.study.schedule import settings_not_read
 
     ran = StudySettings.quick().with_overrides(stage2_steps=70, mlp_steps=300)
     for name in ("ego_mlp/seed_0", "blind/seed_0", "stage1_blind-True/seed_0"):
@@ -157,12 +162,11 @@ def test_constant_velocity_is_one_cell_whichever_training_seeds_run_so_a_run_of_
     assert {c.seed for c in later if c.planner != "cv"} == {1, 2}
 
 
-def _running_at_most(events, jobs):
+def _assert_running_at_most(events, jobs):
     running = 0
-    for what, _ in events:
+    for what, name in events:
         running += 1 if what == "start" else -1
-        assert running <= jobs
-    return True
+        assert running <= jobs, f"{running} cells ran at once after {what} of {name}"
 
 
 def test_a_planner_cell_whose_stage1_cell_is_done_takes_a_free_worker_while_another_stage1_cell_trains():
@@ -190,7 +194,60 @@ def test_a_planner_cell_whose_stage1_cell_is_done_takes_a_free_worker_while_anot
     assert events[0] == ("start", "stage1_paper/seed_1")  # Stage-1 cells first
     assert events.index(("start", "wajepa/seed_0")) < events.index(("end", "stage1_paper/seed_1"))
     assert events.index(("start", "wajepa/seed_1")) > events.index(("end", "stage1_paper/seed_1"))
-    assert _running_at_most(events, 2)
+    _assert_running_at_most(events, 2)
+
+
+_ORPHANED_WORKER = """
+import multiprocessing, os, sys, time
+from concurrent.futures import ProcessPoolExecutor
+from navsim_wajepa.study.schedule import exit_when_orphaned
+
+def train_for_hours(pid_file):
+    with open(pid_file + ".tmp", "w") as f:
+        f.write(str(os.getpid()))
+    os.replace(pid_file + ".tmp", pid_file)
+    time.sleep(600)
+
+if __name__ == "__main__":
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(1, mp_context=context, initializer=exit_when_orphaned, initargs=(0.1,)) as pool:
+        pool.submit(train_for_hours, sys.argv[1]).result()
+"""
+
+
+def _alive(pid):
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"  # a zombie nobody reaped has ended
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="reads process states from /proc")
+def test_a_worker_whose_study_was_killed_alone_ends_instead_of_training_on(tmp_path):
+    """``kill -9`` of the study's main process alone (not its group) ends its spawned workers too: they do not train
+    on for hours beside a folder whose lock is free again."""
+    script, pid_file = tmp_path / "study.py", tmp_path / "worker.pid"
+    script.write_text(_ORPHANED_WORKER)
+    study = subprocess.Popen([sys.executable, str(script), str(pid_file)], start_new_session=True)
+    try:
+        deadline = time.time() + 120
+        while not pid_file.exists() and study.poll() is None and time.time() < deadline:
+            time.sleep(0.05)
+        assert pid_file.exists(), "the worker never started"
+        worker = int(pid_file.read_text())
+        assert _alive(worker)
+        study.send_signal(signal.SIGKILL)  # the main process alone
+        study.wait()
+        deadline = time.time() + 30
+        while _alive(worker) and time.time() < deadline:
+            time.sleep(0.05)
+        assert not _alive(worker), "the orphaned worker trains on"
+    finally:
+        try:
+            os.killpg(study.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
 
 
 def test_a_failed_stage1_cell_stops_the_schedule_with_its_error_before_the_cells_that_need_it_start():
@@ -232,9 +289,9 @@ def test_a_failed_cell_is_reported_at_once_naming_the_cells_still_running_and_no
 
 
 def test_the_failure_report_names_the_cell_the_error_and_how_to_stop_the_running_cells(capsys):
-    from navsim_wajepa.study.run import _report_failure
+    from navsim_wajepa.study.schedule import report_failure
 
-    _report_failure(Cell("stage1_paper/seed_1", "stage1", "wajepa", 1), FloatingPointError("loss is\nnan"),
+    report_failure(Cell("stage1_paper/seed_1", "stage1", "wajepa", 1), FloatingPointError("loss is\nnan"),
                     [Cell("wajepa/seed_0", "planner", "wajepa", 0, "stage1_paper/seed_0")])
     err = capsys.readouterr().err
     assert "cell stage1_paper/seed_1 failed (FloatingPointError: loss is nan)" in err
@@ -328,12 +385,7 @@ def test_results_json_of_a_resumed_study_equals_an_uninterrupted_one_apart_from_
     resumed with ``--resume`` goes on with that cell alone from that point and writes the same results.json as a
     study that ran through (the RNG comes back with the training state); its curve points are what a separate
     evaluation of the checkpoint saved at that step gives."""
-    import os
     import shutil
-    import signal
-    import subprocess
-    import sys
-    import time
 
     args = ["--quick", "--planners", "cv,ego_mlp,no_stage1", "--training-seeds", "0", "--stage2-steps", "40",
             "--mlp-steps", "60", "--curve", "20,40", "--keep-curve-checkpoints", "--no-progress", "--threads", "1"]

@@ -9,7 +9,7 @@ situation tag with 95% t-intervals over training seeds (``metrics.py``, ``report
 NAVSIM devkit importable, ``--pdms`` also scores the held-out logs with NAVSIM's own metric caching
 and one-stage scorer (``pdms.py``).
 
-The study is a list of cells (``study_cells``; ``cells.py``): a Stage-1 run, or one planner at one
+The study is a list of cells (``schedule.py``; ``cells.py`` stores them): a Stage-1 run, or one planner at one
 training seed. Each cell is computed once, recorded atomically under ``runs/<cell>/``, and read back;
 ``--resume`` continues a stopped study and redoes at most the cells that were running; ``--jobs N``
 runs N cells at a time in worker processes. ``--curve`` adds learning-curve points (``curves.py``).
@@ -24,12 +24,11 @@ from __future__ import annotations
 import json
 import os
 import platform
-import sys
 import time
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Optional, Sequence
+from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 import pytorch_lightning as pl
@@ -52,9 +51,10 @@ from .cells import RESUME, CellStore, StudyStateError, settings_fingerprint
 from .curves import CurveRecorder, LossRecorder, budget_step, curve_summary, stage1_curve_summary
 from .metrics import goal_checks, group_masks, group_values, over_training_seeds, per_scene_metrics
 from .probe import probe_features, probe_goal, probe_summary
-from .protocol import PLANNER_KEYS, SETTINGS_NOT_READ, Planner, StudySettings, planner
+from .protocol import Planner, StudySettings, planner
 from .resume import ResumePoint
-from .stage1 import TEST_SPLIT, TRAIN_SPLIT, run_stage1, stage1_name, study_scene_filter
+from .schedule import Cell, exit_when_orphaned, report_failure, schedule_cells, settings_not_read, study_cells
+from .stage1 import TEST_SPLIT, TRAIN_SPLIT, run_stage1, study_scene_filter
 
 SAMPLING = TrajectorySampling(time_horizon=4, interval_length=0.5)
 
@@ -183,55 +183,6 @@ def sample_test(agent: WAJEPAAgent, data: StudyData, seeds: Sequence[int], noise
         out.append(agent.sample_trajectories(features, list(seeds), scene_seeds=scenes).numpy())
         first += size
     return np.transpose(np.concatenate(out), (1, 0, 2, 3)).astype(np.float64)
-
-
-@dataclass(frozen=True)
-class Cell:
-    """One unit of the study: a Stage-1 run (``kind="stage1"``) or one planner at one training seed."""
-
-    name: str  # its folder under runs/, e.g. "stage1_paper/seed_0" or "wajepa/seed_0"
-    kind: str  # stage1 | planner | probe
-    planner: str  # the planner key (stage1: the first planner that needs it; probe: the feature source)
-    seed: int
-    stage1: Optional[str] = None  # planner cells: the Stage-1 cell whose checkpoint initialises them
-
-
-def study_cells(settings: StudySettings) -> List[Cell]:
-    """Every cell of ``settings``, Stage-1 cells first (the planner cells that use them come later)."""
-    stage1: List[Cell] = []
-    planners: List[Cell] = []
-    for seed in settings.training_seeds:
-        for p in (planner(k) for k in settings.planners):
-            if p.kind == "constant_velocity":
-                if seed == settings.training_seeds[0]:  # deterministic: one cell, seed 0's, whichever seeds run, so
-                    planners.append(Cell(f"{p.key}/seed_0", "planner", p.key, 0))  # a run of other seeds reuses it
-                continue
-            needs = None
-            if p.stage1 is not None:
-                needs = f"stage1_{stage1_name(p.stage1)}/seed_{seed}"
-                if all(c.name != needs for c in stage1):
-                    stage1.append(Cell(needs, "stage1", p.key, seed))
-            planners.append(Cell(f"{p.key}/seed_{seed}", "planner", p.key, seed, needs))
-    probes: List[Cell] = []
-    if settings.probe_steps > 0:
-        for seed in settings.training_seeds:
-            for source, stage1_cell in (("stage1", f"stage1_paper/seed_{seed}"), ("random_init", None),
-                                        ("blind", f"stage1_blind-True/seed_{seed}")):
-                if stage1_cell is None or any(c.name == stage1_cell for c in stage1):
-                    probes.append(Cell(f"probe_{source}/seed_{seed}", "probe", source, seed, stage1_cell))
-        if not any(c.planner == "stage1" for c in probes):
-            probes = []  # without a Stage-1 encoder to compare, there is no probe question
-    return stage1 + planners + probes
-
-
-def settings_not_read(name: str):
-    """The settings cell ``name`` (``stage1_paper/seed_0``, ``probe_blind/seed_1``, ``ego_mlp/seed_2``) never reads."""
-    head = name.split("/")[0]
-    if head.startswith("stage1_"):
-        return SETTINGS_NOT_READ["stage1"]
-    if head.startswith("probe_"):
-        return SETTINGS_NOT_READ["probe"]
-    return SETTINGS_NOT_READ[planner(head).kind] if head in PLANNER_KEYS else ()
 
 
 def final_checkpoint(cell: Path, stage2_steps: int) -> Path:
@@ -511,6 +462,7 @@ _WORKER: Dict[str, StudyRunner] = {}
 
 
 def _worker_init(out_dir: str, settings: StudySettings, threads: int, keep_curve_checkpoints: bool) -> None:
+    exit_when_orphaned()
     torch.set_num_threads(threads)
     runner = StudyRunner(Path(out_dir), settings, progress=False, resume=True, keep_curve_checkpoints=keep_curve_checkpoints)
     runner.prepare()  # the world exists: this reads the scenes' features once per worker
@@ -520,37 +472,6 @@ def _worker_init(out_dir: str, settings: StudySettings, threads: int, keep_curve
 def _worker_run(cell: Cell) -> str:
     _WORKER["runner"].run_cell(cell)
     return cell.name
-
-
-def schedule_cells(todo: Sequence[Cell], jobs: int, submit: Callable[[Cell], Future],
-                   on_done: Callable[[Cell], None] = lambda cell: None,
-                   on_failure: Callable[[Cell, BaseException, List[Cell]], None] = lambda cell, error, running: None
-                   ) -> None:
-    """Run ``todo`` with at most ``jobs`` cells at a time, each started by ``submit`` (which returns its future) as
-    soon as the Stage-1 cell it starts from is no longer among ``todo``'s unfinished cells: Stage-1 cells first, the
-    others in ``todo``'s order. A planner or probe cell whose Stage-1 cell was done before, or that needs none (the
-    MLPs), takes a free worker while another Stage-1 cell still trains. A failed cell stops the schedule with its
-    error (its record is never written), after ``on_failure(cell, error, cells still running)``: no other cell
-    starts, and the cells already running are the caller's to wait for."""
-    if jobs < 1:
-        raise ValueError(f"jobs must be positive, got {jobs}")
-    waiting = sorted(todo, key=lambda c: c.kind != "stage1")  # stable: todo's order within each kind
-    unfinished = {c.name for c in todo}
-    running: Dict[Future, Cell] = {}
-    while waiting or running:
-        # a Stage-1 cell needs none, so while cells wait, one is always ready or running
-        for cell in [c for c in waiting if c.stage1 not in unfinished][:jobs - len(running)]:
-            waiting.remove(cell)
-            running[submit(cell)] = cell
-        finished, _ = wait(running, return_when=FIRST_COMPLETED)
-        for future in finished:
-            cell = running.pop(future)
-            error = future.exception()
-            if error is not None:
-                on_failure(cell, error, [c for f, c in running.items() if f not in finished])
-                raise error
-            unfinished.discard(cell.name)
-            on_done(cell)
 
 
 def run_cells_in_workers(runner: StudyRunner, todo: Sequence[Cell]) -> None:
@@ -565,17 +486,9 @@ def run_cells_in_workers(runner: StudyRunner, todo: Sequence[Cell]) -> None:
     with ProcessPoolExecutor(runner.jobs, mp_context=context, initializer=_worker_init,
                              initargs=(str(runner.out), runner.settings, threads, runner.keep_curve_checkpoints)) as pool:
         schedule_cells(todo, runner.jobs, lambda cell: pool.submit(_worker_run, cell), lambda cell: bar.update(1),
-                       _report_failure)
+                       report_failure)
     bar.close()
 
 
-def _report_failure(cell: Cell, error: BaseException, running: List[Cell]) -> None:
-    """Say at once that ``cell`` failed, not only when the cells still running (hours, at full size) are done."""
-    text = " ".join(f"{type(error).__name__}: {error}".split())
-    waits = (f"; the study stops when the {len(running)} cell(s) still running end ({', '.join(c.name for c in running)}): "
-             "Ctrl-C stops them now, and --resume goes on from their last resume points" if running else "")
-    print(f"\nwajepa study: cell {cell.name} failed ({text}){waits}", file=sys.stderr, flush=True)
-
-
-__all__ = ["StudyRunner", "final_checkpoint", "StudyData", "Cell", "study_cells", "schedule_cells", "write_study_world", "TRAIN_SPLIT", "TEST_SPLIT",
+__all__ = ["StudyRunner", "final_checkpoint", "StudyData", "write_study_world", "TRAIN_SPLIT", "TEST_SPLIT",
            "StudyStateError"]

@@ -143,7 +143,7 @@ def test_resume_with_other_probe_steps_is_refused_for_a_done_probe_cell_alone(tm
     before = _files(probed)
     code, err = _run(["--quick", "--out", probed, "--no-progress", "--resume", "--probe-steps", "0"], capsys)
     assert code == 2 and f"probe_steps: {StudySettings.quick().probe_steps} -> 0" in err and _files(probed) == before
-    from navsim_wajepa.study.run import settings_not_read
+    from navsim_wajepa.study.schedule import settings_not_read
 
     assert "probe_steps" in settings_not_read("ego_mlp/seed_0") and "probe_steps" in settings_not_read("stage1_paper/seed_0")
     assert "probe_steps" not in settings_not_read("probe_stage1/seed_0")
