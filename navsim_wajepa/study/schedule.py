@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 import sys
+import threading
 import time
 from concurrent.futures import FIRST_COMPLETED, Future, wait
 from dataclasses import dataclass
@@ -111,8 +112,6 @@ def exit_when_orphaned(poll_s: float = ORPHAN_POLL_S) -> None:
     own (``kill -9`` of one pid; a scheduler kills the whole group and needs none of this) would otherwise leave its
     workers training their cells for hours with the folder's lock already free, so that a second study could start
     beside them. The worker ends as a killed one does: its cell goes on from its last resume point with ``--resume``."""
-    import threading
-
     parent = os.getppid()
 
     def watch() -> None:
