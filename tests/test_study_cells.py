@@ -15,6 +15,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import pytest
 import torch
+from _processes import process_ended
 
 from navsim_wajepa.eval.baselines import train_ego_mlp
 from navsim_wajepa.study.cells import ARRAYS, RECORD, RESUME, CellStore, StudyStateError, settings_fingerprint
@@ -215,14 +216,6 @@ if __name__ == "__main__":
 """
 
 
-def _alive(pid):
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"  # a zombie nobody reaped has ended
-    except FileNotFoundError:
-        return False
-
-
 @pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="reads process states from /proc")
 def test_a_worker_whose_study_was_killed_alone_ends_instead_of_training_on(tmp_path):
     """``kill -9`` of the study's main process alone (not its group) ends its spawned workers too: they do not train
@@ -236,13 +229,13 @@ def test_a_worker_whose_study_was_killed_alone_ends_instead_of_training_on(tmp_p
             time.sleep(0.05)
         assert pid_file.exists(), "the worker never started"
         worker = int(pid_file.read_text())
-        assert _alive(worker)
+        assert not process_ended(worker)
         study.send_signal(signal.SIGKILL)  # the main process alone
         study.wait()
         deadline = time.time() + 30
-        while _alive(worker) and time.time() < deadline:
+        while not process_ended(worker) and time.time() < deadline:
             time.sleep(0.05)
-        assert not _alive(worker), "the orphaned worker trains on"
+        assert process_ended(worker), "the orphaned worker trains on"
     finally:
         try:
             os.killpg(study.pid, signal.SIGKILL)

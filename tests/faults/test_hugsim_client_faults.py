@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import pytest
+from _processes import process_ended
 
 from navsim_wajepa.closed_loop import fake_hugsim
 from navsim_wajepa.closed_loop.hugsim import HugsimPlanner, serve
@@ -83,8 +84,7 @@ def test_an_orphaned_client_process_exits_when_its_launcher_dies(tmp_path):
                              timeout=60).stdout.split()[0])
     deadline = time.monotonic() + 90
     while time.monotonic() < deadline:
-        status = Path(f"/proc/{pid}/status")
-        if not status.exists() or "\nState:\tZ" in status.read_text():
+        if process_ended(pid):
             return
         time.sleep(0.5)
     os.kill(pid, 9)
